@@ -1,0 +1,152 @@
+"""Pinhole depth-camera model: intrinsics, depth conversion, back-projection.
+
+Conventions (OpenCV / RealSense optical frame): ``x`` right, ``y`` down,
+``z`` along the optical axis, pixel ``(u, v)`` = (column, row) with the
+centre of the top-left pixel at ``(0, 0)``. A depth image holds the ``z``
+coordinate of the surface seen at each pixel, in metres; ``0`` marks an
+invalid pixel (no reading), as the RealSense SDK does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: RealSense z16 value for a saturated / unreadable pixel.
+Z16_SATURATED = 65535
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of a depth camera.
+
+    Attributes:
+        width: image width in pixels.
+        height: image height in pixels.
+        fx: focal length along ``u`` (pixels).
+        fy: focal length along ``v`` (pixels).
+        cx: principal point ``u`` (pixels).
+        cy: principal point ``v`` (pixels).
+        min_range: nearest valid depth (m).
+        max_range: farthest valid depth (m).
+    """
+
+    width: int = 640
+    height: int = 480
+    fx: float = 385.0
+    fy: float = 385.0
+    cx: float = 319.5
+    cy: float = 239.5
+    min_range: float = 0.1
+    max_range: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(
+                f"camera.width/height must be positive, got {self.width}x{self.height}"
+            )
+        if not (self.fx > 0 and self.fy > 0):
+            raise ValueError(f"camera.fx/fy must be positive, got fx={self.fx}, fy={self.fy}")
+        if not (0 <= self.min_range < self.max_range):
+            raise ValueError(
+                "camera.min_range must be >= 0 and below camera.max_range, got "
+                f"{self.min_range} and {self.max_range}"
+            )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Image shape ``(height, width)``."""
+        return (self.height, self.width)
+
+    @property
+    def fovy_deg(self) -> float:
+        """Vertical field of view in degrees."""
+        return float(np.degrees(2.0 * np.arctan(0.5 * self.height / self.fy)))
+
+    def matrix(self) -> FloatArray:
+        """The 3x3 intrinsic matrix ``K``."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> CameraIntrinsics:
+        """Intrinsics of the image resized by ``factor`` (e.g. 0.125 for 640 -> 80)."""
+        w = round(self.width * factor)
+        h = round(self.height * factor)
+        sx = w / self.width
+        sy = h / self.height
+        return CameraIntrinsics(
+            width=w,
+            height=h,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+            min_range=self.min_range,
+            max_range=self.max_range,
+        )
+
+
+def valid_mask(depth_m: FloatArray, intrinsics: CameraIntrinsics) -> NDArray[np.bool_]:
+    """Pixels whose depth is a finite reading inside the camera's range."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (d >= intrinsics.min_range) & (d <= intrinsics.max_range)
+
+
+def depth_to_metres(depth: NDArray[np.generic], depth_scale: float = 0.001) -> FloatArray:
+    """Convert a depth image to float metres with invalid pixels set to 0.
+
+    A ``uint16`` image is RealSense z16: ``value * depth_scale`` metres, with 0
+    (no reading) and 65535 (saturated) invalid. A float image is taken as
+    metres already; NaN and negative values become 0.
+    """
+    arr = np.asarray(depth)
+    if arr.ndim != 2:
+        raise ValueError(f"depth image must be 2-D (H, W), got shape {arr.shape}")
+    if arr.dtype == np.uint16:
+        out = arr.astype(np.float64) * depth_scale
+        out[(arr == 0) | (arr == Z16_SATURATED)] = 0.0
+        return out
+    if np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(
+            f"depth image of integer type {arr.dtype} is not supported: pass uint16 "
+            "(RealSense z16, millimetres) or float metres"
+        )
+    out = arr.astype(np.float64, copy=True)
+    out[~np.isfinite(out) | (out < 0)] = 0.0
+    return out
+
+
+def back_project(
+    depth_m: FloatArray, intrinsics: CameraIntrinsics
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Back-project a depth image to camera-frame 3-D points.
+
+    Returns:
+        points: (H, W, 3) camera-frame points in metres (zeros where invalid).
+        valid: (H, W) mask of valid pixels.
+    """
+    d = np.asarray(depth_m, dtype=np.float64)
+    if d.shape != intrinsics.shape:
+        raise ValueError(
+            f"depth image shape {d.shape} does not match the intrinsics {intrinsics.shape}"
+        )
+    valid = valid_mask(d, intrinsics)
+    z = np.where(valid, d, 0.0)
+    v, u = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width].astype(np.float64)
+    x = (u - intrinsics.cx) / intrinsics.fx * z
+    y = (v - intrinsics.cy) / intrinsics.fy * z
+    return np.stack([x, y, z], axis=-1), valid
+
+
+def project(points_cam: FloatArray, intrinsics: CameraIntrinsics) -> FloatArray:
+    """Project camera-frame points (N, 3) to pixels (N, 2) as (u, v)."""
+    p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
+        v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
+    return np.stack([u, v], axis=-1)

@@ -1,0 +1,118 @@
+"""The two interfaces the servo loop is written against.
+
+The simulator (``geoservo.sim``) implements both; so do the vendor backends
+(``geoservo.hardware.xarm``, ``geoservo.hardware.realsense``) and the replay
+camera. Everything is in SI units; twists are flange-frame (body) twists in
+the order ``(v, w)``: linear first, angular second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Protocol, Self, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from geoservo.camera_model import CameraIntrinsics
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Joint angles and velocities at time ``t``.
+
+    Attributes:
+        t: timestamp in seconds (monotonic clock of the source).
+        q: (6,) joint angles, rad.
+        qd: (6,) joint velocities, rad/s.
+    """
+
+    t: float
+    q: FloatArray
+    qd: FloatArray
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """One depth image.
+
+    Attributes:
+        t: timestamp in seconds (same clock as the arm's where possible).
+        depth: (H, W) depth in metres, 0 where there is no reading.
+        intrinsics: the camera intrinsics of this image.
+        index: frame counter of the source (increases by one per new frame).
+    """
+
+    t: float
+    depth: FloatArray
+    intrinsics: CameraIntrinsics
+    index: int = 0
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """A 6-DOF arm: read joint state, command torque or flange body velocity.
+
+    Use as a context manager: ``with arm: ...`` connects, and on exit (normal
+    or by exception) stops the arm and disconnects.
+    """
+
+    #: Drives this arm accepts: a subset of {"torque", "velocity"}.
+    drives: frozenset[str]
+
+    def connect(self) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+    def read_joint_state(self) -> JointState:
+        """Latest joint angles and velocities."""
+        ...
+
+    def send_joint_torque(self, tau: FloatArray) -> None:
+        """Command joint torques (6,), N m."""
+        ...
+
+    def send_body_velocity(self, xi: FloatArray) -> None:
+        """Command the flange body twist (6,) = (v m/s, w rad/s) in the flange frame."""
+        ...
+
+    def stop(self) -> None:
+        """Bring the arm to rest now (zero velocity / hold)."""
+        ...
+
+
+@runtime_checkable
+class DepthCamera(Protocol):
+    """A depth camera giving metric depth frames."""
+
+    def connect(self) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics: ...
+
+    def read_depth(self) -> DepthFrame:
+        """Latest depth frame (blocks until one is available or raises TimeoutError)."""
+        ...
