@@ -1,0 +1,271 @@
+"""Build the MuJoCo plant: the shipped xArm6 URDF + actuators + camera + square-hole scene.
+
+The plant is loaded from the same URDF as the controller's pinocchio model
+(``geoservo/assets/xarm6.urdf``) through ``mujoco.MjSpec``; joint armature,
+damping, torque actuators, the eye-in-hand camera and the feature are added
+here. The feature (a plate with a square through-hole and a backing wall
+behind it) is one mocap body, so it can be placed in front of the taught
+target view and displaced after teaching without recompiling.
+
+Feature frame: origin at the centre of the plate's front face, ``z`` into the
+plate (away from a camera that faces it), ``x``/``y`` along the plate edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from geoservo.camera_model import CameraIntrinsics
+from geoservo.lie import SE3, SO3
+from geoservo.robot.model import DEFAULT_ARMATURE, default_urdf_path
+
+_FALSE = mujoco.mjtLimited.mjLIMITED_FALSE
+FEATURE_BODY = "feature"
+CAMERA_NAME = "eye_in_hand"
+FLANGE_BODY = "link6"
+
+#: Rotation from the optical frame (z forward, y down) to MuJoCo's camera frame
+#: (looks along -z, y up): a half turn about x.
+R_OPTICAL_MUJOCO = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Physics of the simulated arm.
+
+    Attributes:
+        timestep: physics step (s), at most 2 ms.
+        integrator: MuJoCo integrator name: "RK4", "implicitfast", "Euler".
+        armature: (6,) reflected rotor inertia, kg m^2 (same default as the controller model).
+        joint_damping: (6,) viscous joint friction, N m s / rad.
+        joint_limits: enforce the URDF joint limits.
+        gravity: enable gravity (-9.81 m/s^2 along base z).
+    """
+
+    timestep: float = 0.001
+    integrator: str = "RK4"
+    armature: tuple[float, ...] = DEFAULT_ARMATURE
+    joint_damping: tuple[float, ...] = (0.0,) * 6
+    joint_limits: bool = True
+    gravity: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0 < self.timestep <= 0.002:
+            raise ValueError(f"plant.timestep must be in (0, 0.002] s, got {self.timestep}")
+        if self.integrator not in _INTEGRATORS:
+            raise ValueError(
+                f"plant.integrator must be one of {sorted(_INTEGRATORS)}, got {self.integrator!r}"
+            )
+        for name in ("armature", "joint_damping"):
+            v = getattr(self, name)
+            if len(v) != 6 or any(x < 0 for x in v):
+                raise ValueError(f"plant.{name} must be 6 non-negative values, got {v}")
+
+
+_INTEGRATORS = {
+    "RK4": mujoco.mjtIntegrator.mjINT_RK4,
+    "Euler": mujoco.mjtIntegrator.mjINT_EULER,
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+}
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    """The eye-in-hand depth camera: intrinsics and hand-eye transform ``T_flange_cam``.
+
+    ``T_flange_cam`` is the optical frame (z forward, x right, y down) in the
+    flange frame; the default puts the optical axis along the flange z axis.
+    """
+
+    intrinsics: CameraIntrinsics = field(default_factory=CameraIntrinsics)
+    T_flange_cam: SE3 = field(default_factory=lambda: SE3.from_rt(np.eye(3), [0.0, 0.0, 0.02]))
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """The square-hole feature (SPEC section 5).
+
+    Attributes:
+        plate_size: side of the square plate (m).
+        hole_size: side of the square through-hole (m).
+        plate_thickness: (m).
+        plate_distance: distance from the camera to the plate along the optical axis
+            at the target pose (m), used when ``feature_pose`` is None.
+        backing_distance: distance from the plate to the wall behind it (m).
+        backing_size: side of the square backing wall (m).
+        feature_pose: explicit ``T_base_feature``; None places the plate
+            ``plate_distance`` ahead of the camera at the target, facing it.
+        feature_offset: rigid transform ``D`` applied after teaching:
+            ``T_base_feature <- D T_base_feature``.
+    """
+
+    plate_size: float = 0.24
+    hole_size: float = 0.08
+    plate_thickness: float = 0.01
+    plate_distance: float = 0.30
+    backing_distance: float = 0.5
+    backing_size: float = 2.0
+    feature_pose: SE3 | None = None
+    feature_offset: SE3 = field(default_factory=SE3.identity)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.hole_size < self.plate_size:
+            raise ValueError(
+                "scene.hole_size must be positive and smaller than scene.plate_size, got "
+                f"{self.hole_size} and {self.plate_size}"
+            )
+        for name in ("plate_thickness", "plate_distance", "backing_distance", "backing_size"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"scene.{name} must be positive, got {getattr(self, name)}")
+
+    def feature_pose_for(self, T_base_cam_target: SE3) -> SE3:
+        """``T_base_feature`` as taught: explicit, or ahead of the target camera."""
+        if self.feature_pose is not None:
+            return self.feature_pose
+        return T_base_cam_target @ SE3.from_rt(np.eye(3), [0.0, 0.0, self.plate_distance])
+
+    def plate_corners(self) -> np.ndarray:
+        """(8, 3) outer and hole corners of the plate front face, feature frame (m)."""
+        a, b = self.plate_size / 2, self.hole_size / 2
+        sq = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=float)
+        return np.vstack([np.c_[sq * a, np.zeros(4)], np.c_[sq * b, np.zeros(4)]])
+
+
+def _add_feature(spec: mujoco.MjSpec, scene: SceneSettings) -> None:
+    body = spec.worldbody.add_body(name=FEATURE_BODY, mocap=True)
+    a, b, t = scene.plate_size / 2, scene.hole_size / 2, scene.plate_thickness / 2
+    w = (a - b) / 2  # half-width of each frame bar
+    rgba = [0.75, 0.55, 0.3, 1.0]
+    bars = [
+        ([0.0, b + w, t], [a, w, t]),
+        ([0.0, -(b + w), t], [a, w, t]),
+        ([b + w, 0.0, t], [w, b, t]),
+        ([-(b + w), 0.0, t], [w, b, t]),
+    ]
+    for i, (pos, size) in enumerate(bars):
+        body.add_geom(
+            name=f"plate_{i}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=pos,
+            size=size,
+            rgba=rgba,
+            contype=0,
+            conaffinity=0,
+        )
+    s = scene.backing_size / 2
+    body.add_geom(
+        name="backing",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=[0.0, 0.0, scene.backing_distance + 0.01],
+        size=[s, s, 0.01],
+        rgba=[0.6, 0.6, 0.65, 1.0],
+        contype=0,
+        conaffinity=0,
+    )
+
+
+def build_plant(
+    plant: PlantSettings | None = None,
+    camera: CameraMount | None = None,
+    scene: SceneSettings | None = None,
+) -> mujoco.MjModel:
+    """Compile the MuJoCo model of the arm, its camera and the feature."""
+    plant = plant or PlantSettings()
+    camera = camera or CameraMount()
+    scene = scene or SceneSettings()
+    spec = mujoco.MjSpec.from_file(str(default_urdf_path()))
+    spec.compiler.discardvisual = False  # our geoms are visual-only (no contacts)
+    spec.option.timestep = plant.timestep
+    spec.option.integrator = _INTEGRATORS[plant.integrator]
+    spec.option.gravity = [0.0, 0.0, -9.81 if plant.gravity else 0.0]
+    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    if not plant.joint_limits:
+        spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
+    spec.visual.global_.offwidth = max(camera.intrinsics.width, 640)
+    spec.visual.global_.offheight = max(camera.intrinsics.height, 480)
+    spec.visual.map.znear = 0.005
+    spec.visual.map.zfar = 20.0
+    for geom in spec.geoms:
+        geom.contype = 0
+        geom.conaffinity = 0
+    for i, joint in enumerate(spec.joints):
+        joint.armature = plant.armature[i]
+        joint.damping = [plant.joint_damping[i], 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
+        joint.limited = (
+            mujoco.mjtLimited.mjLIMITED_TRUE
+            if plant.joint_limits
+            else mujoco.mjtLimited.mjLIMITED_FALSE
+        )
+    effort = _effort_limits()
+    for i, joint in enumerate(spec.joints):
+        act = spec.add_actuator(name=f"motor{i + 1}", target=joint.name)
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        act.gainprm[0] = 1.0
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.ctrlrange = [-effort[i], effort[i]]
+    T = camera.T_flange_cam
+    R_mj = T.rotation @ R_OPTICAL_MUJOCO
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R_mj.reshape(-1))
+    spec.body(FLANGE_BODY).add_camera(
+        name=CAMERA_NAME,
+        pos=T.translation.tolist(),
+        quat=quat.tolist(),
+        fovy=camera.intrinsics.fovy_deg,
+    )
+    spec.worldbody.add_light(pos=[0.0, 0.0, 3.0], dir=[0.0, 0.0, -1.0])
+    _add_feature(spec, scene)
+    return spec.compile()
+
+
+def _effort_limits() -> np.ndarray:
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(default_urdf_path()).getroot()
+    out = []
+    for j in root.findall("joint"):
+        lim = j.find("limit")
+        if j.get("type") == "revolute" and lim is not None:
+            out.append(float(lim.get("effort", "inf")))
+    return np.array(out)
+
+
+def feature_in_view(
+    T_base_cam: SE3, T_base_feature: SE3, scene: SceneSettings, intrinsics: CameraIntrinsics
+) -> tuple[bool, float]:
+    """Whether the whole plate is in view, and the fraction of its corners in view.
+
+    A corner is in view when it lies in front of the camera within range and
+    projects inside the image.
+    """
+    corners = T_base_feature.apply(scene.plate_corners())
+    in_cam = T_base_cam.inverse().apply(corners)
+    z = in_cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intrinsics.fx * in_cam[:, 0] / z + intrinsics.cx
+        v = intrinsics.fy * in_cam[:, 1] / z + intrinsics.cy
+    ok = (
+        (z > intrinsics.min_range)
+        & (z < intrinsics.max_range)
+        & (u >= 0)
+        & (u <= intrinsics.width - 1)
+        & (v >= 0)
+        & (v <= intrinsics.height - 1)
+    )
+    return bool(ok.all()), float(ok.mean())
+
+
+__all__ = [
+    "CAMERA_NAME",
+    "FEATURE_BODY",
+    "SO3",
+    "CameraMount",
+    "PlantSettings",
+    "SceneSettings",
+    "build_plant",
+    "feature_in_view",
+]

@@ -1,0 +1,283 @@
+"""The simulated world and its views as an :class:`Arm` and a :class:`DepthCamera`.
+
+:class:`Simulator` owns the MuJoCo model and data. :class:`SimArm` and
+:class:`SimCamera` implement the hardware interfaces on top of it, and
+:class:`SimPacer` advances simulated time (the real-time pacer sleeps instead),
+so the servo loop is the same code for the simulator and the real arm.
+
+Velocity drive: like the xArm's Cartesian velocity mode, the simulated arm
+tracks a commanded flange body twist with its own joint-level servo, run at
+every physics step: ``qd_des = J_b^+ xi_cmd``, ``tau = bias(q, qd) + M(q) k_v
+(qd_des - qd)`` (MuJoCo's own model, standing in for the arm's firmware).
+"""
+
+from __future__ import annotations
+
+import logging
+from types import TracebackType
+from typing import Self
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from geoservo.camera_model import CameraIntrinsics
+from geoservo.hardware.interfaces import DepthFrame, JointState
+from geoservo.lie import SE3
+from geoservo.robot.model import damped_inverse
+from geoservo.sim.scene import (
+    CAMERA_NAME,
+    FEATURE_BODY,
+    FLANGE_BODY,
+    CameraMount,
+    PlantSettings,
+    SceneSettings,
+    build_plant,
+)
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+class Simulator:
+    """MuJoCo world: xArm6 plant, eye-in-hand camera, square-hole feature.
+
+    Args:
+        plant, camera, scene: settings (defaults: the reference scenario's).
+        velocity_gain: ``k_v`` (1/s) of the simulated arm's joint velocity servo.
+    """
+
+    def __init__(
+        self,
+        plant: PlantSettings | None = None,
+        camera: CameraMount | None = None,
+        scene: SceneSettings | None = None,
+        velocity_gain: float = 60.0,
+    ) -> None:
+        self.plant = plant or PlantSettings()
+        self.camera = camera or CameraMount()
+        self.scene = scene or SceneSettings()
+        self.model = build_plant(self.plant, self.camera, self.scene)
+        self.data = mujoco.MjData(self.model)
+        self.velocity_gain = velocity_gain
+        self._flange_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FLANGE_BODY)
+        self._mocap_id = int(
+            self.model.body_mocapid[
+                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FEATURE_BODY)
+            ]
+        )
+        self._renderer: mujoco.Renderer | None = None
+        self._velocity_cmd: FloatArray | None = None
+        self._frame_index = 0
+        self._M = np.zeros((6, 6))
+        self._J = np.zeros((6, 6))
+        self._jacp = np.zeros((3, 6))
+        self._jacr = np.zeros((3, 6))
+
+    # ----- state ----------------------------------------------------------
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return float(self.data.time)
+
+    def reset(self, q: ArrayLike, qd: ArrayLike | None = None) -> None:
+        """Put the arm at rest (or at ``qd``) at ``q``, time 0, no command."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = np.asarray(q, dtype=np.float64)
+        self.data.qvel[:] = 0.0 if qd is None else np.asarray(qd, dtype=np.float64)
+        self.data.ctrl[:] = 0.0
+        self._velocity_cmd = None
+        mujoco.mj_forward(self.model, self.data)
+
+    def joint_state(self) -> JointState:
+        return JointState(self.time, self.data.qpos.copy(), self.data.qvel.copy())
+
+    def flange_pose(self) -> SE3:
+        """``T_base_flange`` from MuJoCo's own kinematics."""
+        m = np.eye(4)
+        m[:3, :3] = self.data.xmat[self._flange_id].reshape(3, 3)
+        m[:3, 3] = self.data.xpos[self._flange_id]
+        return SE3(m)
+
+    def camera_pose(self) -> SE3:
+        """``T_base_cam`` (optical frame) from MuJoCo's kinematics."""
+        return self.flange_pose() @ self.camera.T_flange_cam
+
+    def flange_pose_at(self, q: ArrayLike) -> SE3:
+        """Flange pose at ``q`` without disturbing the simulation state."""
+        scratch = mujoco.MjData(self.model)
+        scratch.qpos[:] = np.asarray(q, dtype=np.float64)
+        mujoco.mj_kinematics(self.model, scratch)
+        m = np.eye(4)
+        m[:3, :3] = scratch.xmat[self._flange_id].reshape(3, 3)
+        m[:3, 3] = scratch.xpos[self._flange_id]
+        return SE3(m)
+
+    def mass_matrix(self) -> FloatArray:
+        """MuJoCo's joint mass matrix at the current state (with armature)."""
+        mujoco.mj_fullM(self.model, self.data, self._M)
+        return self._M.copy()
+
+    def body_jacobian(self) -> FloatArray:
+        """MuJoCo's flange body Jacobian at the current state, rows (v, w)."""
+        mujoco.mj_jacBody(self.model, self.data, self._jacp, self._jacr, self._flange_id)
+        R = self.data.xmat[self._flange_id].reshape(3, 3)
+        self._J[:3] = R.T @ self._jacp
+        self._J[3:] = R.T @ self._jacr
+        return self._J.copy()
+
+    def mechanical_energy(self) -> tuple[float, float]:
+        """MuJoCo's (potential, kinetic) energy at the current state (J)."""
+        mujoco.mj_energyPos(self.model, self.data)
+        mujoco.mj_energyVel(self.model, self.data)
+        return float(self.data.energy[0]), float(self.data.energy[1])
+
+    # ----- scene ----------------------------------------------------------
+    def set_feature_pose(self, T_base_feature: SE3) -> None:
+        """Place the plate-and-wall feature."""
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, T_base_feature.rotation.reshape(-1))
+        self.data.mocap_pos[self._mocap_id] = T_base_feature.translation
+        self.data.mocap_quat[self._mocap_id] = quat
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def feature_pose(self) -> SE3:
+        m = np.eye(4)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, self.data.mocap_quat[self._mocap_id])
+        m[:3, :3] = R.reshape(3, 3)
+        m[:3, 3] = self.data.mocap_pos[self._mocap_id]
+        return SE3(m)
+
+    # ----- commands and time ---------------------------------------------
+    def set_torque(self, tau: ArrayLike) -> None:
+        self._velocity_cmd = None
+        self.data.ctrl[:] = np.asarray(tau, dtype=np.float64)
+
+    def set_body_velocity(self, xi: ArrayLike) -> None:
+        self._velocity_cmd = np.asarray(xi, dtype=np.float64).reshape(6).copy()
+
+    def _velocity_servo(self) -> None:
+        assert self._velocity_cmd is not None
+        J_inv, _ = damped_inverse(self.body_jacobian())
+        qd_des = J_inv @ self._velocity_cmd
+        M = self.mass_matrix()
+        tau = self.data.qfrc_bias + M @ (self.velocity_gain * (qd_des - self.data.qvel))
+        lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
+        self.data.ctrl[:] = np.clip(tau, lo, hi)
+
+    def advance(self, duration: float) -> None:
+        """Step the physics for ``duration`` seconds (rounded to whole steps, at least one)."""
+        n = max(1, round(duration / self.model.opt.timestep))
+        for _ in range(n):
+            if self._velocity_cmd is not None:
+                self._velocity_servo()
+            mujoco.mj_step(self.model, self.data)
+
+    # ----- camera ---------------------------------------------------------
+    def render_depth(self) -> FloatArray:
+        """Depth image (H, W) in metres along the optical axis; 0 outside the camera's range."""
+        intr = self.camera.intrinsics
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, intr.height, intr.width)
+            self._renderer.enable_depth_rendering()
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        self._renderer.update_scene(self.data, camera=CAMERA_NAME)
+        depth = np.asarray(self._renderer.render(), dtype=np.float64)
+        depth[(depth < intr.min_range) | (depth > intr.max_range)] = 0.0
+        self._frame_index += 1
+        return depth
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class SimArm:
+    """The simulated xArm6 as an :class:`~geoservo.hardware.Arm` (torque and velocity drive)."""
+
+    drives = frozenset({"torque", "velocity"})
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim = sim
+        self.connected = False
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def disconnect(self) -> None:
+        self.stop()
+        self.connected = False
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+    def read_joint_state(self) -> JointState:
+        return self.sim.joint_state()
+
+    def send_joint_torque(self, tau: FloatArray) -> None:
+        self.sim.set_torque(tau)
+
+    def send_body_velocity(self, xi: FloatArray) -> None:
+        self.sim.set_body_velocity(xi)
+
+    def stop(self) -> None:
+        self.sim.set_body_velocity(np.zeros(6))
+
+
+class SimCamera:
+    """The simulated eye-in-hand depth camera as a :class:`~geoservo.hardware.DepthCamera`."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim = sim
+        self._index = 0
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.sim.camera.intrinsics
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        self.sim.close()
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+    def read_depth(self) -> DepthFrame:
+        self._index += 1
+        return DepthFrame(self.sim.time, self.sim.render_depth(), self.intrinsics, self._index)
+
+
+class SimPacer:
+    """Advances simulated time; the real-time counterpart sleeps instead."""
+
+    def __init__(self, sim: Simulator) -> None:
+        self.sim = sim
+
+    def now(self) -> float:
+        return self.sim.time
+
+    def wait(self, duration: float) -> None:
+        self.sim.advance(duration)

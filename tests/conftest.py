@@ -1,0 +1,36 @@
+"""Shared fixtures: reference data from ../shared/reference, headless rendering."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "reference"
+
+TARGET_Q = np.array([2.097886, 0.724312, -0.839503, 2.169444, 1.516691, -3.031637])
+INITIAL_Q = {
+    "pose1": np.array([1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290]),
+    "pose2": np.array([1.612684, 0.706858, -1.507964, 0.647517, 1.398009, -3.286455]),
+    "pose3": np.array([1.768018, -0.324631, -0.560251, 1.117011, 0.951204, -3.438299]),
+    "pose4": np.array([1.302016, 0.509636, -0.301942, 1.680752, 1.619666, -2.556908]),
+}
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    if not REFERENCE.is_dir():
+        pytest.skip(f"reference data not found at {REFERENCE}")
+    return REFERENCE
+
+
+def random_configurations(n: int, seed: int = 0) -> np.ndarray:
+    """Joint vectors drawn uniformly inside practical xArm6 limits."""
+    rng = np.random.default_rng(seed)
+    lo = np.array([-3.0, -2.0, -3.8, -3.0, -1.6, -3.0])
+    hi = np.array([3.0, 2.0, 0.1, 3.0, 3.0, 3.0])
+    return rng.uniform(lo, hi, size=(n, 6))
