@@ -81,8 +81,12 @@ class Simulator:
         return float(self.data.time)
 
     def reset(self, q: ArrayLike, qd: ArrayLike | None = None) -> None:
-        """Put the arm at rest (or at ``qd``) at ``q``, time 0, no command."""
+        """Put the arm at rest (or at ``qd``) at ``q``, time 0, no command; the feature stays."""
+        mocap_pos = self.data.mocap_pos.copy()
+        mocap_quat = self.data.mocap_quat.copy()
         mujoco.mj_resetData(self.model, self.data)
+        self.data.mocap_pos[:] = mocap_pos
+        self.data.mocap_quat[:] = mocap_quat
         self.data.qpos[:] = np.asarray(q, dtype=np.float64)
         self.data.qvel[:] = 0.0 if qd is None else np.asarray(qd, dtype=np.float64)
         self.data.ctrl[:] = 0.0

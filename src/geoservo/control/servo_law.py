@@ -1,0 +1,210 @@
+"""The servo law as a pure step: state and measurement in, command out.
+
+Modes (SPEC section 4): ``pose`` applies ``u_ES + u_DI``; the image term
+``u_DC`` (``hybrid``, ``image``) is added by the caller as ``extra_wrench``.
+
+Drives:
+
+* ``torque``: joint torques ``tau = G + J_b^T (u - J_b^-T G)`` (= ``J_b^T u``),
+  clipped to the actuator limits;
+* ``velocity``: the xArm's Cartesian velocity mode. The same law drives an
+  internal reference model of the closed-loop task-space dynamics,
+  ``Mt xi_dot = -p^x xi - e(g, g*) - K_d xi (+ u_DC)`` (gravity is the arm's
+  own business in this mode), integrated semi-implicitly at the servo
+  period; its twist is sent as the command, scaled down uniformly so that
+  every joint speed ``|J_b^-1 xi|`` and the linear and angular speeds stay
+  within the limits (the reference state is clipped too, anti-windup).
+
+Every command is checked finite; a non-finite one is replaced by a safe
+command (zero twist, or gravity torque) and flagged.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from geoservo.control.gains import Gains
+from geoservo.control.passivity import geometric_error, pose_control
+from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
+from geoservo.lie import SE3
+from geoservo.robot.model import ArmTerms
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+DRIVES = ("torque", "velocity")
+
+
+@dataclass(frozen=True)
+class SpeedLimits:
+    """Limits applied to velocity-drive commands.
+
+    Attributes:
+        joint_speed: max |qd_i| (rad/s); the authors used pi/20.
+        linear_speed: max |v| (m/s).
+        angular_speed: max |w| (rad/s).
+    """
+
+    joint_speed: float = float(np.pi / 20)
+    linear_speed: float = 0.25
+    angular_speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("joint_speed", "linear_speed", "angular_speed"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"controller.limits.{name} must be positive")
+
+
+@dataclass(frozen=True)
+class LawState:
+    """Internal state of the law: the reference model's twist (velocity drive)."""
+
+    xi_ref: FloatArray = field(default_factory=lambda: np.zeros(6))
+
+
+@dataclass(frozen=True)
+class Command:
+    """What one step of the law sends to the arm, and what it computed on the way.
+
+    Attributes:
+        drive: "torque" or "velocity".
+        tau: (6,) joint torque (torque drive) or zeros.
+        twist: (6,) flange body twist command (velocity drive) or zeros.
+        u: (6,) the body wrench ``u_ES + u_DI + u_DC``.
+        u_ES, u_DI, u_DC: (6,) its parts.
+        H_d: desired energy at this state (J).
+        saturated: the command was clipped or scaled to a limit.
+        safe_fallback: the raw command was not finite and was replaced.
+    """
+
+    drive: str
+    tau: FloatArray
+    twist: FloatArray
+    u: FloatArray
+    u_ES: FloatArray
+    u_DI: FloatArray
+    u_DC: FloatArray
+    H_d: float
+    saturated: bool
+    safe_fallback: bool
+
+
+@dataclass(frozen=True)
+class ServoLaw:
+    """Gains, drive, servo period and limits of the law.
+
+    Attributes:
+        gains: ``K_p``, ``K_R``, ``K_d``.
+        drive: "torque" or "velocity".
+        dt: servo period (s).
+        effort_limits: (6,) joint torque limits (N m), torque drive.
+        limits: speed limits, velocity drive.
+        singular_sigma: warn when the smallest singular value of ``J_b`` falls below.
+    """
+
+    gains: Gains = field(default_factory=Gains)
+    drive: str = "torque"
+    dt: float = 0.001
+    effort_limits: FloatArray = field(default_factory=lambda: np.full(6, np.inf))
+    limits: SpeedLimits = field(default_factory=SpeedLimits)
+    singular_sigma: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.drive not in DRIVES:
+            raise ValueError(f"controller.drive must be one of {DRIVES}, got {self.drive!r}")
+        if not self.dt > 0:
+            raise ValueError(f"servo period must be positive, got {self.dt}")
+
+    def step(
+        self,
+        terms: ArmTerms,
+        target: SE3,
+        state: LawState,
+        u_dc: FloatArray | None = None,
+    ) -> tuple[Command, LawState]:
+        """One servo step. Pure: returns the command and the next law state."""
+        if terms.sigma_min < self.singular_sigma:
+            log.warning(
+                "near a singularity: smallest singular value of J_b = %.4f (< %.3f); "
+                "the command goes through the damped inverse and is bounded",
+                terms.sigma_min,
+                self.singular_sigma,
+            )
+        dc = np.zeros(6) if u_dc is None else np.asarray(u_dc, dtype=np.float64)
+        if self.drive == "torque":
+            return self._torque(terms, target, dc), state
+        return self._velocity(terms, target, state, dc)
+
+    def _torque(self, terms: ArmTerms, target: SE3, dc: FloatArray) -> Command:
+        pc = pose_control(terms, target, self.gains, extra_wrench=dc)
+        tau = pc.tau
+        fallback = not np.all(np.isfinite(tau))
+        if fallback:
+            log.error("non-finite torque command replaced by gravity compensation")
+            tau = terms.gravity.copy() if np.all(np.isfinite(terms.gravity)) else np.zeros(6)
+        clipped = np.clip(tau, -self.effort_limits, self.effort_limits)
+        return Command(
+            drive="torque",
+            tau=clipped,
+            twist=np.zeros(6),
+            u=pc.u,
+            u_ES=pc.u_ES,
+            u_DI=pc.u_DI,
+            u_DC=dc,
+            H_d=pc.H_d,
+            saturated=bool(np.any(clipped != tau)),
+            safe_fallback=fallback,
+        )
+
+    def _velocity(
+        self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray
+    ) -> tuple[Command, LawState]:
+        g = self.gains
+        Mt = terms.Mt
+        xi = state.xi_ref
+        p = Mt @ xi
+        e = geometric_error(terms.T_base_flange, target, g)
+        u_es = -gyroscopic_matrix(p) @ xi - e
+        u_di = -g.Kd @ xi
+        # semi-implicit: (Mt + dt Kd) xi+ = Mt xi + dt (-p^x xi - e + u_DC)
+        rhs = Mt @ xi + self.dt * (u_es + dc)
+        xi_new = np.asarray(np.linalg.solve(Mt + self.dt * g.Kd, rhs), dtype=np.float64)
+        fallback = not np.all(np.isfinite(xi_new))
+        if fallback:
+            log.error("non-finite twist command replaced by zero")
+            xi_new = np.zeros(6)
+        scale = self._speed_scale(xi_new, terms.J_b_inv)
+        twist = np.asarray(scale * xi_new, dtype=np.float64)
+        kinetic = 0.5 * float(xi @ Mt @ xi)
+        dx = terms.T_base_flange.translation - target.translation
+        potential = 0.5 * float(dx @ g.Kp @ dx) + 0.5 * float(
+            np.trace(g.KR @ (np.eye(3) - target.rotation.T @ terms.T_base_flange.rotation))
+        )
+        cmd = Command(
+            drive="velocity",
+            tau=np.zeros(6),
+            twist=twist,
+            u=u_es + u_di + dc,
+            u_ES=u_es,
+            u_DI=u_di,
+            u_DC=dc,
+            H_d=kinetic + potential,
+            saturated=scale < 1.0,
+            safe_fallback=fallback,
+        )
+        return cmd, LawState(twist)
+
+    def _speed_scale(self, xi: FloatArray, J_inv: FloatArray) -> float:
+        lim = self.limits
+        qd = J_inv @ xi
+        ratios = [
+            float(np.abs(qd).max()) / lim.joint_speed,
+            float(np.linalg.norm(xi[:3])) / lim.linear_speed,
+            float(np.linalg.norm(xi[3:])) / lim.angular_speed,
+        ]
+        worst = max(ratios)
+        return 1.0 if worst <= 1.0 else 1.0 / worst

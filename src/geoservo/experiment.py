@@ -1,0 +1,156 @@
+"""The paper's experiment in simulation: teach the target, servo from every initial pose.
+
+``run_experiment(scenario)`` builds the MuJoCo world and the controller's
+(independent) pinocchio model, teaches the target (moves the arm to the
+target joint angles, places the feature, records the target depth map),
+applies the scenario's feature displacement, then runs Algorithm 1 from each
+initial pose through :func:`geoservo.servo.run_servo`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from geoservo.control.servo_law import ServoLaw
+from geoservo.lie import SE3
+from geoservo.robot.model import ArmModel, forward_kinematics
+from geoservo.scenario import Scenario, ScenarioError
+from geoservo.servo import LoopSettings, RunLog, run_servo
+from geoservo.sim.scene import feature_in_view
+from geoservo.sim.simulator import SimArm, SimCamera, SimPacer, Simulator
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class Teaching:
+    """What was taught at the target: flange pose, feature pose and depth map."""
+
+    T_base_flange: SE3
+    T_base_feature: SE3
+    depth: FloatArray
+
+
+@dataclass
+class ExperimentResult:
+    scenario: Scenario
+    teaching: Teaching
+    runs: list[RunLog]
+
+    def trajectories(self) -> dict[str, np.ndarray]:
+        """All arrays in the trajectories.npz layout (plus ``target_depth``)."""
+        out: dict[str, np.ndarray] = {"target_depth": self.teaching.depth.astype(np.float32)}
+        out["T_base_flange_target"] = self.teaching.T_base_flange.matrix
+        for run in self.runs:
+            out.update(run.arrays())
+        return out
+
+
+def loop_settings(scenario: Scenario) -> LoopSettings:
+    c, r = scenario.controller, scenario.run
+    return LoopSettings(
+        servo_rate_hz=c.servo_rate,
+        camera_rate_hz=c.camera_rate_hz,
+        max_time=r.max_time,
+        tol_geodesic=r.tol_geodesic,
+        tol_position=r.tol_position,
+        tol_rotation_deg=r.tol_rotation_deg,
+        snapshot_steps=r.snapshot_steps,
+    )
+
+
+def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
+    c = scenario.controller
+    return ServoLaw(
+        gains=c.gains,
+        drive=c.drive,
+        dt=1.0 / c.servo_rate,
+        effort_limits=model.effort_limits,
+        limits=c.limits,
+    )
+
+
+def validate(scenario: Scenario, model: ArmModel) -> None:
+    """Joint vectors within limits (errors name the field)."""
+    try:
+        model.check_joint_vector(scenario.target_q, "target.q")
+        for i, pose in enumerate(scenario.initial):
+            model.check_joint_vector(pose.q, f"initial[{i}].q ({pose.name})")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
+def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
+    """Move to the target, place the feature, record the target depth map.
+
+    Raises:
+        ScenarioError: if the whole plate is not in view at the target.
+    """
+    q = np.asarray(scenario.target_q)
+    sim.reset(q)
+    T_cam = sim.camera_pose()
+    T_feature = scenario.scene.feature_pose_for(T_cam)
+    whole, _ = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
+    if not whole:
+        raise ScenarioError(
+            "scene.feature_pose: the feature is not (wholly) in view of the camera at the "
+            "target pose; place it in front of the target camera (or omit feature_pose)"
+        )
+    sim.set_feature_pose(T_feature)
+    depth = sim.render_depth()
+    T_target = forward_kinematics(model, model.create_data(), q)
+    return Teaching(T_target, T_feature, depth)
+
+
+def run_experiment(
+    scenario: Scenario,
+    on_frame: Callable[[str, int, RunLog], None] | None = None,
+) -> ExperimentResult:
+    """Run every initial pose of ``scenario`` in simulation."""
+    model = ArmModel.build(scenario.model)
+    validate(scenario, model)
+    sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+    try:
+        teaching = teach(sim, scenario, model)
+        T_feature_now = scenario.scene.feature_offset @ teaching.T_base_feature
+        sim.set_feature_pose(T_feature_now)
+        law = build_law(scenario, model)
+        settings = loop_settings(scenario)
+        runs = []
+        for pose in scenario.initial:
+            sim.reset(np.asarray(pose.q))
+            _, frac = feature_in_view(
+                sim.camera_pose(), T_feature_now, scenario.scene, scenario.camera.intrinsics
+            )
+            if frac == 0.0:
+                log.warning("%s: no corner of the plate is in view at the initial pose", pose.name)
+            arm, camera, pacer = SimArm(sim), SimCamera(sim), SimPacer(sim)
+            with arm:
+                cb = None
+                if on_frame is not None:
+
+                    def cb(k: int, run: RunLog, _n: str = pose.name) -> None:
+                        on_frame(_n, k, run)
+
+                runs.append(
+                    run_servo(
+                        pose.name,
+                        arm,
+                        camera,
+                        pacer,
+                        model,
+                        teaching.T_base_flange,
+                        law,
+                        settings,
+                        on_frame=cb,
+                    )
+                )
+        return ExperimentResult(scenario, teaching, runs)
+    finally:
+        sim.close()

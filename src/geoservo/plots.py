@@ -1,0 +1,614 @@
+"""Figures from a run's trajectories (the paper's Fig. 4 and Fig. 5, energy, loop time).
+
+Plotting lives apart from the math: every function here takes the *content* of a
+``trajectories.npz`` as a mapping (``dict(np.load(path))`` or the in-memory dict the
+runner builds) and writes PNG files. Matplotlib is imported lazily inside the
+functions and always with the non-interactive ``Agg`` backend; nothing is shown.
+
+Keys, for each run name ``N`` (for instance ``"pose1"``):
+
+- ``N_t`` (T,) time, s
+- ``N_q`` (T, 6), ``N_qd`` (T, 6) joint angles (rad) and rates (rad/s)
+- ``N_T_base_flange`` (T, 4, 4) flange pose in the base frame, m
+- ``N_u`` (T, 6) applied wrench, force (N) then torque (N m)
+- ``N_H``, ``N_H_d`` (T,) Hamiltonian and desired (shaped) energy, J
+- ``N_geodesic``, ``N_delta_p``, ``N_delta_R`` (T,) the paper's distance ``d`` and its
+  two parts (paper Appendix B; dimensionless, as the paper reports them)
+- ``N_kinetic`` (T,) kinetic energy, J
+- ``N_loop_ms`` (T,) wall time of one servo step, ms
+- ``N_depth`` (K, H, W) depth frames, m (0 = invalid), at times ``N_depth_t`` (K,) s and
+  step indices ``N_depth_step`` (K,)
+- optional: ``N_position_error`` (T) m, ``N_rotation_error`` (T) rad, ``N_u_DC`` (T, 6),
+  ``N_image_error`` (T)
+
+and the run-wide ``target_depth`` (H, W), m.
+
+A run is any prefix ``P`` for which ``P + "_geodesic"`` is a key.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = [
+    "MissingDataError",
+    "plot_energy",
+    "plot_errors",
+    "plot_fig4",
+    "plot_fig5",
+    "plot_loop_time",
+    "run_names",
+    "write_all_figures",
+]
+
+logger = logging.getLogger(__name__)
+
+Trajectories = Mapping[str, Any]
+
+DPI = 120
+_PNG_KWARGS = {"compress_level": 3}  # faster to write, files stay small
+_RUN_KEY = "_geodesic"
+
+
+class MissingDataError(KeyError):
+    """A figure's required arrays are absent from the trajectories."""
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _pyplot() -> Any:
+    """Import ``matplotlib.pyplot`` on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _natural_key(name: str) -> list[Any]:
+    """Sort key that orders ``pose2`` before ``pose10``."""
+    return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", name)]
+
+
+def run_names(traj: Trajectories) -> list[str]:
+    """Run names in ``traj``: the prefixes ``P`` with a ``P + "_geodesic"`` key.
+
+    Names may themselves contain underscores (``"pose_1"``). Returned in natural order
+    (``pose2`` before ``pose10``).
+    """
+    names = [k[: -len(_RUN_KEY)] for k in traj if k.endswith(_RUN_KEY) and len(k) > len(_RUN_KEY)]
+    return sorted(set(names), key=_natural_key)
+
+
+def _get(traj: Trajectories, key: str) -> np.ndarray | None:
+    value = traj.get(key)
+    return None if value is None else np.asarray(value)
+
+
+def _require(traj: Trajectories, keys: Sequence[str], what: str) -> list[np.ndarray]:
+    missing = [k for k in keys if k not in traj]
+    if missing:
+        raise MissingDataError(f"{what}: missing arrays {', '.join(missing)}")
+    return [np.asarray(traj[k]) for k in keys]
+
+
+def _series(
+    traj: Trajectories, name: str, key: str, what: str, *, warn: bool = True
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(t, y)`` for run ``name`` and array suffix ``key``, or None (with a warning)."""
+    t = _get(traj, f"{name}_t")
+    y = _get(traj, f"{name}_{key}")
+    if t is None or y is None:
+        if warn:
+            missing = [k for k, v in ((f"{name}_t", t), (f"{name}_{key}", y)) if v is None]
+            logger.warning("%s: run %r skipped, missing %s", what, name, ", ".join(missing))
+        return None
+    n = min(len(t), len(y))
+    if warn and (n != len(t) or n != len(y)):
+        logger.warning(
+            "%s: run %r has %d times but %d samples of %r; using the first %d",
+            what,
+            name,
+            len(t),
+            len(y),
+            key,
+            n,
+        )
+    return t[:n].astype(float), y[:n].astype(float)
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    plt = _pyplot()
+    try:
+        fig.tight_layout()
+        fig.savefig(path, dpi=DPI, pil_kwargs=_PNG_KWARGS)
+    finally:
+        plt.close(fig)
+    logger.info("wrote %s", path)
+    return path
+
+
+def _style(ax: Axes, ylabel: str, title: str, *, legend: bool = True) -> None:
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize="small")
+
+
+def _positive_for_log(y: np.ndarray) -> np.ndarray:
+    """Values for a log axis: non-positive and non-finite entries become NaN (gaps)."""
+    out = np.array(y, dtype=float)
+    out[~np.isfinite(out) | (out <= 0.0)] = np.nan
+    return out
+
+
+def _colours(names: Sequence[str]) -> dict[str, Any]:
+    plt = _pyplot()
+    cycle = plt.get_cmap("tab10")
+    return {n: cycle(i % 10) for i, n in enumerate(names)}
+
+
+# --------------------------------------------------------------------------- Fig. 5
+
+
+_Draw = Callable[[Trajectories, Sequence[str], dict[str, Any], list["Axes"], bool], bool]
+"""Draws a panel on the given axes for the given runs; returns whether anything was drawn."""
+
+
+@dataclass(frozen=True)
+class _Panel:
+    """One Fig. 5 panel: which arrays it draws and how."""
+
+    tag: str
+    file: str
+    draw: _Draw
+    n_axes: int = 1
+
+
+def _draw_scalar(key: str, ylabel: str, title: str) -> _Draw:
+    def draw(
+        traj: Trajectories,
+        names: Sequence[str],
+        colours: dict[str, Any],
+        axes: list[Axes],
+        warn: bool,
+    ) -> bool:
+        ax = axes[0]
+        drawn = False
+        for name in names:
+            s = _series(traj, name, key, f"Fig. 5 {key}", warn=warn)
+            if s is None:
+                continue
+            ax.plot(s[0], s[1], color=colours[name], label=name, lw=1.6)
+            drawn = True
+        _style(ax, ylabel, title)
+        return drawn
+
+    return draw
+
+
+def _draw_input(
+    traj: Trajectories,
+    names: Sequence[str],
+    colours: dict[str, Any],
+    axes: list[Axes],
+    warn: bool,
+) -> bool:
+    """(d) input u_t: norm of the force part (N) and of the torque part (N m) per run."""
+    ax_f, ax_m = axes
+    drawn = False
+    for name in names:
+        s = _series(traj, name, "u", "Fig. 5 u", warn=warn)
+        if s is None:
+            continue
+        t, u = s
+        if u.ndim != 2 or u.shape[1] != 6:
+            if warn:
+                logger.warning("Fig. 5 u: run %r has u of shape %s, not (T, 6)", name, u.shape)
+            continue
+        ax_f.plot(t, np.linalg.norm(u[:, :3], axis=1), color=colours[name], label=name, lw=1.6)
+        ax_m.plot(t, np.linalg.norm(u[:, 3:], axis=1), color=colours[name], label=name, lw=1.6)
+        drawn = True
+    _style(ax_f, r"force $\|\mathbf{f}_t\|$ (N)", r"(d) input $\mathbf{u}_t$: force")
+    _style(ax_m, r"torque $\|\boldsymbol{\tau}_t\|$ (N m)", r"(d) input $\mathbf{u}_t$: torque")
+    return drawn
+
+
+_FIG5_PANELS: tuple[_Panel, ...] = (
+    _Panel(
+        "a",
+        "fig5a_geodesic.png",
+        _draw_scalar("geodesic", r"$d(g_t, g^*)$ (dimensionless)", "(a) geodesic distance d"),
+    ),
+    _Panel(
+        "b",
+        "fig5b_delta_p.png",
+        _draw_scalar(
+            "delta_p", r"$\delta_p(g_t, g^*)$ (dimensionless)", r"(b) position term $\delta_p$"
+        ),
+    ),
+    _Panel(
+        "c",
+        "fig5c_delta_R.png",
+        _draw_scalar(
+            "delta_R", r"$\delta_R(g_t, g^*)$ (dimensionless)", r"(c) rotation term $\delta_R$"
+        ),
+    ),
+    _Panel("d", "fig5d_input.png", _draw_input, n_axes=2),
+    _Panel(
+        "e",
+        "fig5e_kinetic.png",
+        _draw_scalar("kinetic", r"$E = \frac{1}{2} p^T M_t^{-1} p$ (J)", "(e) kinetic energy"),
+    ),
+)
+
+
+def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
+    """The paper's Fig. 5, one curve per run (legend = run names), x axis time in s.
+
+    Panels: (a) the paper's geodesic distance ``d`` (dimensionless); (b) ``delta_p`` and
+    (c) ``delta_R``, its position and rotation terms (dimensionless, the paper's metric
+    ``G = Mt^-1``); (d) the input ``u_t`` as the norm of its force part (N) and of its
+    torque part (N m), in two stacked axes; (e) kinetic energy (J).
+
+    Writes ``fig5_all.png`` (all panels: a b c on top, d-force d-torque e below) and one
+    PNG per panel (``fig5a_geodesic.png``, ``fig5b_delta_p.png``, ``fig5c_delta_R.png``,
+    ``fig5d_input.png``, ``fig5e_kinetic.png``). A panel with no data for any run is
+    not written (warning) and left blank in ``fig5_all.png``. Where plain position or
+    rotation errors exist also writes ``errors_mm_deg.png`` (see :func:`plot_errors`).
+
+    Returns the paths written. Raises :class:`MissingDataError` if there are no runs.
+    """
+    plt = _pyplot()
+    names = run_names(traj)
+    if not names:
+        raise MissingDataError("Fig. 5: no runs (no key ends in '_geodesic')")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    colours = _colours(names)
+    written: list[Path] = []
+
+    # One PNG per panel.
+    for panel in _FIG5_PANELS:
+        if panel.n_axes == 1:
+            fig, ax = plt.subplots(figsize=(5.0, 3.6))
+            axes = [ax]
+        else:
+            fig, axs = plt.subplots(panel.n_axes, 1, figsize=(5.0, 5.2), sharex=True)
+            axes = list(axs)
+        if panel.draw(traj, names, colours, axes, True):
+            written.append(_save(fig, out_dir / panel.file))
+        else:
+            plt.close(fig)
+            logger.warning("Fig. 5 %s: no run has the data, %s not written", panel.tag, panel.file)
+
+    # All panels together: a b c / d-force d-torque e.
+    fig, grid = plt.subplots(2, 3, figsize=(15.0, 8.0))
+    cells = {
+        "a": [grid[0, 0]],
+        "b": [grid[0, 1]],
+        "c": [grid[0, 2]],
+        "d": [grid[1, 0], grid[1, 1]],
+        "e": [grid[1, 2]],
+    }
+    any_drawn = False
+    for panel in _FIG5_PANELS:
+        # Warnings for missing runs were already given for the per-panel files.
+        drawn = panel.draw(traj, names, colours, cells[panel.tag], False)
+        any_drawn |= drawn
+        if not drawn:
+            for ax in cells[panel.tag]:
+                ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+    fig.suptitle("Fig. 5: servo runs")
+    if any_drawn:
+        written.append(_save(fig, out_dir / "fig5_all.png"))
+    else:
+        plt.close(fig)
+        logger.warning("Fig. 5: no panel has data, fig5_all.png not written")
+
+    if any(f"{n}_position_error" in traj or f"{n}_rotation_error" in traj for n in names):
+        written.append(plot_errors(traj, out_dir))
+    return written
+
+
+def plot_errors(traj: Trajectories, out_dir: Path) -> Path:
+    """Plain pose errors per run, log-y: position error (mm) and rotation error (deg).
+
+    Uses the optional ``N_position_error`` (m, plotted in mm) and ``N_rotation_error``
+    (rad, plotted in deg). Writes ``errors_mm_deg.png``. Raises
+    :class:`MissingDataError` if no run has either array.
+    """
+    plt = _pyplot()
+    names = run_names(traj)
+    colours = _colours(names)
+    fig, (ax_p, ax_r) = plt.subplots(1, 2, figsize=(10.0, 3.8))
+    drawn = False
+    for name in names:
+        t = _get(traj, f"{name}_t")
+        if t is None:
+            continue
+        for ax, key, scale in (
+            (ax_p, "position_error", 1e3),
+            (ax_r, "rotation_error", 180 / np.pi),
+        ):
+            y = _get(traj, f"{name}_{key}")
+            if y is None:
+                continue
+            n = min(len(t), len(y))
+            ax.plot(
+                t[:n],
+                _positive_for_log(y[:n] * scale),
+                color=colours[name],
+                label=name,
+                lw=1.6,
+            )
+            drawn = True
+    if not drawn:
+        plt.close(fig)
+        raise MissingDataError("errors: no run has position_error or rotation_error")
+    for ax in (ax_p, ax_r):
+        ax.set_yscale("log")
+    _style(ax_p, "position error (mm)", r"position error $\|x - x^*\|$")
+    _style(ax_r, "rotation error (deg)", r"rotation error $\angle(R^{*T} R)$")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return _save(fig, out_dir / "errors_mm_deg.png")
+
+
+# --------------------------------------------------------------------------- Fig. 4
+
+
+def _valid_depth(depth: np.ndarray) -> np.ma.MaskedArray:
+    """Depth (m) with invalid pixels (0, negative, non-finite) masked."""
+    d = np.asarray(depth, dtype=float)
+    return np.ma.masked_where(~np.isfinite(d) | (d <= 0.0), d)
+
+
+def _depth_edges(depth: np.ma.MaskedArray, threshold: float, grow: int) -> np.ndarray:
+    """Pixels at a depth jump above ``threshold`` (m) to a valid 4-neighbour.
+
+    Jumps to invalid pixels are not edges. ``grow`` > 1 thickens the edges to about
+    ``grow`` pixels so that they survive the downsampling of a small panel.
+    """
+    d = np.ma.filled(depth, np.nan)
+    edges = np.zeros(d.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        dy = np.abs(np.diff(d, axis=0)) > threshold
+        dx = np.abs(np.diff(d, axis=1)) > threshold
+    edges[:-1, :] |= dy
+    edges[1:, :] |= dy
+    edges[:, :-1] |= dx
+    edges[:, 1:] |= dx
+    for _ in range(max(0, grow - 1) // 2):
+        e = edges.copy()
+        e[1:, :] |= edges[:-1, :]
+        e[:-1, :] |= edges[1:, :]
+        e[:, 1:] |= edges[:, :-1]
+        e[:, :-1] |= edges[:, 1:]
+        edges = e
+    return edges
+
+
+EDGE_COLOUR = "#ff00ff"
+
+
+def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
+    """The paper's Fig. 4 for run ``name``: its K depth frames side by side.
+
+    Each panel shows the target depth map (``target_depth``, m) in grayscale with the
+    current frame (``N_depth[k]``, m) over it as a semi-transparent colour map (one
+    colour scale for all panels, colour bar in m) and the current frame's depth edges
+    (jumps of more than 2 cm or 5 % of the depth range) in magenta, so that the shift
+    of the feature against the target shows. Invalid pixels (0 or non-finite) are
+    transparent (white where both maps are invalid). Panels are titled with the
+    frame's time t (s) and step index; more than five frames wrap onto further rows.
+    Writes ``fig4_<name>.png``; raises :class:`MissingDataError` if ``N_depth``,
+    ``N_depth_t`` or ``target_depth`` is missing.
+    """
+    plt = _pyplot()
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import ListedColormap, Normalize
+
+    depth, depth_t, target = _require(
+        traj, [f"{name}_depth", f"{name}_depth_t", "target_depth"], f"Fig. 4 ({name})"
+    )
+    steps = _get(traj, f"{name}_depth_step")
+    if depth.ndim == 2:
+        depth = depth[None]
+    k = depth.shape[0]
+    if k == 0:
+        raise MissingDataError(f"Fig. 4 ({name}): no depth frames")
+
+    tgt = _valid_depth(target)
+    frames = [_valid_depth(depth[i]) for i in range(k)]
+    valid = np.concatenate([f.compressed() for f in [tgt, *frames]])
+    if valid.size:
+        vmin, vmax = (float(v) for v in np.percentile(valid, [2.0, 98.0]))
+    else:
+        vmin, vmax = 0.0, 1.0
+    if vmax <= vmin:
+        vmax = vmin + 1e-3
+    norm = Normalize(vmin=vmin, vmax=vmax)
+
+    ncols = min(k, 5)
+    nrows = int(np.ceil(k / ncols))
+    h, w = tgt.shape
+    panel_w = 3.2
+    panel_h = panel_w * h / w + 0.5
+    fig, axs = plt.subplots(
+        nrows, ncols, figsize=(panel_w * ncols + 1.2, panel_h * nrows + 0.4), squeeze=False
+    )
+    transparent = (0.0, 0.0, 0.0, 0.0)
+    gray = plt.get_cmap("gray").with_extremes(bad=transparent)
+    colour = plt.get_cmap("turbo").with_extremes(bad=transparent)
+    edge_cmap = ListedColormap([EDGE_COLOUR]).with_extremes(bad=transparent)
+    grow = int(np.ceil(w / (panel_w * DPI)))
+    threshold = max(0.02, 0.05 * (vmax - vmin))
+    for i, ax in enumerate(axs.flat):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if i >= k:
+            ax.axis("off")
+            continue
+        ax.set_facecolor("white")
+        ax.imshow(tgt, cmap=gray, norm=norm, interpolation="antialiased")
+        ax.imshow(frames[i], cmap=colour, norm=norm, alpha=0.5, interpolation="antialiased")
+        edges = _depth_edges(frames[i], threshold, grow)
+        ax.imshow(
+            np.ma.masked_where(~edges, np.ones(edges.shape)),
+            cmap=edge_cmap,
+            vmin=0.0,
+            vmax=1.0,
+            interpolation="nearest",
+        )
+        t_i = float(depth_t[i]) if i < len(depth_t) else float("nan")
+        title = f"t = {t_i:.2f} s"
+        if steps is not None and i < len(steps):
+            title += f" (step {int(steps[i])})"
+        ax.set_title(title, fontsize="medium")
+    cbar = fig.colorbar(
+        ScalarMappable(norm=norm, cmap=colour), ax=axs.ravel().tolist(), shrink=0.85, pad=0.02
+    )
+    cbar.set_label("depth (m)")
+    fig.suptitle(
+        f"Fig. 4 ({name}): depth frame (colour, its edges magenta) over the target depth (gray)"
+    )
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"fig4_{name}.png"
+    # The colour bar spans several axes, which tight_layout cannot place: save directly.
+    try:
+        fig.savefig(path, dpi=DPI, pil_kwargs=_PNG_KWARGS, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    logger.info("wrote %s", path)
+    return path
+
+
+# --------------------------------------------------------------------------- energy, loop time
+
+
+def plot_energy(traj: Trajectories, out_dir: Path) -> Path:
+    """Desired energy ``H_d`` (J) per run against time (s), log-y: Theorem 1.
+
+    Along the closed loop ``H_d`` should never increase. Non-positive samples are left
+    as gaps on the log axis. Writes ``energy_H_d.png``; raises
+    :class:`MissingDataError` if no run has ``N_H_d``.
+    """
+    plt = _pyplot()
+    names = run_names(traj)
+    colours = _colours(names)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    drawn = False
+    for name in names:
+        s = _series(traj, name, "H_d", "energy H_d")
+        if s is None:
+            continue
+        t, hd = s
+        rises = int(np.sum(np.diff(hd) > 1e-9 * max(1.0, float(np.nanmax(np.abs(hd))))))
+        label = name if rises == 0 else f"{name} ({rises} rises)"
+        ax.plot(t, _positive_for_log(hd), color=colours[name], label=label, lw=1.6)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        raise MissingDataError("energy: no run has H_d")
+    ax.set_yscale("log")
+    _style(ax, "H_d (J)", "desired energy H_d (Theorem 1: non-increasing)")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return _save(fig, out_dir / "energy_H_d.png")
+
+
+def plot_loop_time(traj: Trajectories, out_dir: Path) -> Path:
+    """Loop time per step (ms) per run: per-step trace (left) and histogram (right).
+
+    The median of each run is marked (dashed line, value in the legend). Writes
+    ``loop_time.png``; raises :class:`MissingDataError` if no run has ``N_loop_ms``.
+    """
+    plt = _pyplot()
+    names = run_names(traj)
+    colours = _colours(names)
+    data: dict[str, np.ndarray] = {}
+    for name in names:
+        y = _get(traj, f"{name}_loop_ms")
+        if y is None:
+            logger.warning("loop time: run %r skipped, missing %s_loop_ms", name, name)
+            continue
+        y = np.asarray(y, dtype=float)
+        y = y[np.isfinite(y)]
+        if y.size:
+            data[name] = y
+    if not data:
+        raise MissingDataError("loop time: no run has loop_ms")
+
+    fig, (ax_s, ax_h) = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    all_ms = np.concatenate(list(data.values()))
+    lo, hi = float(np.min(all_ms)), float(np.max(all_ms))
+    bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 40)
+    for name, y in data.items():
+        med = float(np.median(y))
+        c = colours[name]
+        ax_s.plot(np.arange(len(y)), y, color=c, lw=1.0, label=f"{name} (median {med:.2f} ms)")
+        ax_s.axhline(med, color=c, ls="--", lw=1.0)
+        ax_h.hist(y, bins=bins, color=c, histtype="step", lw=1.6, label=name)
+        ax_h.axvline(med, color=c, ls="--", lw=1.2)
+    ax_s.set_xlabel("step")
+    ax_s.set_ylabel("loop time (ms)")
+    ax_s.set_title("loop time per step (dashed: median)")
+    ax_s.grid(True, alpha=0.3)
+    ax_s.legend(fontsize="small")
+    ax_h.set_xlabel("loop time (ms)")
+    ax_h.set_ylabel("steps")
+    ax_h.set_title("loop time histogram (dashed: median)")
+    ax_h.grid(True, alpha=0.3)
+    ax_h.legend(fontsize="small")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return _save(fig, out_dir / "loop_time.png")
+
+
+# --------------------------------------------------------------------------- all
+
+
+def write_all_figures(traj: Trajectories, out_dir: Path) -> list[Path]:
+    """Create ``out_dir`` and write every figure the data allows.
+
+    Calls :func:`plot_fig5` (with ``errors_mm_deg.png`` where plain errors exist),
+    :func:`plot_fig4` for every run, :func:`plot_energy` and :func:`plot_loop_time`.
+    A figure whose required arrays are missing is skipped with a logger warning.
+    Returns the paths written.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    def attempt(what: str, fn: Callable[[], Path | list[Path]]) -> None:
+        try:
+            result = fn()
+        except MissingDataError as exc:
+            logger.warning("%s skipped: %s", what, exc.args[0] if exc.args else exc)
+            return
+        written.extend(result if isinstance(result, list) else [result])
+
+    attempt("Fig. 5", lambda: plot_fig5(traj, out_dir))
+    for name in run_names(traj):
+        attempt(f"Fig. 4 ({name})", functools.partial(plot_fig4, traj, name, out_dir))
+    attempt("energy", lambda: plot_energy(traj, out_dir))
+    attempt("loop time", lambda: plot_loop_time(traj, out_dir))
+    return written

@@ -1,0 +1,83 @@
+"""Result files of a run: ``summary.json``, ``trajectories.npz``, ``figures/``.
+
+Written atomically (to a temporary name, then renamed), so a failed run
+never leaves a half-written file behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoservo.servo import RunLog
+
+
+def run_summary(run: RunLog) -> dict[str, Any]:
+    """The ``summary.json`` entry of one run."""
+    loop = np.asarray(run.rows.get("loop_ms", [np.nan]), dtype=float)
+    return {
+        "name": run.name,
+        "converged": bool(run.converged),
+        "steps": int(run.steps),
+        "time_s": run.last("t") if "t" in run.rows else 0.0,
+        "final_position_error_m": run.last("position_error"),
+        "final_rotation_error_rad": run.last("rotation_error"),
+        "final_geodesic": run.last("geodesic"),
+        "loop_ms_median": float(np.median(loop)),
+        "loop_ms_p95": float(np.percentile(loop, 95)),
+        "saturated_servo_steps": int(run.saturated_steps),
+        "min_sigma_J_b": float(np.min(np.asarray(run.rows.get("sigma_min", [np.nan])))),
+    }
+
+
+def summary(scenario_name: str, runs: list[RunLog], extra: dict[str, Any] | None = None) -> dict:
+    out: dict[str, Any] = {"scenario": scenario_name, "runs": [run_summary(r) for r in runs]}
+    if extra:
+        out.update(extra)
+    return out
+
+
+def _atomic_write(path: Path, write: Any, suffix: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_summary(path: Path, content: dict[str, Any]) -> None:
+    def w(tmp: str) -> None:
+        Path(tmp).write_text(json.dumps(content, indent=2) + "\n")
+
+    _atomic_write(path, w, ".json")
+
+
+def write_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    def w(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
+
+    _atomic_write(path, w, ".npz")
+
+
+def format_table(content: dict[str, Any]) -> str:
+    """The run table the CLI prints."""
+    head = f"{'pose':<10} {'converged':>9} {'steps':>6} {'pos mm':>8} {'rot deg':>8} {'d':>8} {'loop ms':>8}"
+    lines = [head, "-" * len(head)]
+    for r in content["runs"]:
+        lines.append(
+            f"{r['name']:<10} {('yes' if r['converged'] else 'NO'):>9} {r['steps']:>6d} "
+            f"{1e3 * r['final_position_error_m']:>8.3f} "
+            f"{np.degrees(r['final_rotation_error_rad']):>8.4f} "
+            f"{r['final_geodesic']:>8.4f} {r['loop_ms_median']:>8.2f}"
+        )
+    return "\n".join(lines)

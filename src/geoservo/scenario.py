@@ -1,0 +1,401 @@
+"""Scenario files (TOML): what to run, with every key but the poses defaulted.
+
+Minimal file::
+
+    [target]
+    q = [2.097886, 0.724312, -0.839503, 2.169444, 1.516691, -3.031637]
+    [[initial]]
+    name = "pose1"
+    q = [1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290]
+
+Sections and keys (defaults in :class:`Scenario` and the settings classes):
+``name``, ``seed``; ``[target] q``; ``[[initial]] name, q``;
+``[controller] mode, drive, Kp, KR, Kd, servo_rate_hz, camera_rate_hz`` and
+``[controller.limits] joint_speed, linear_speed, angular_speed``;
+``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
+``[scene] plate_size, hole_size, plate_thickness, plate_distance,
+backing_distance, backing_size, feature_pose, feature_offset``;
+``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
+``[plant] timestep, integrator, armature, joint_damping, joint_limits``;
+``[model] armature, mass_scale`` (the controller's model; perturb it here).
+A transform is ``{ xyz = [x, y, z], rpy = [roll, pitch, yaw] }`` (m, rad),
+``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoservo.camera_model import CameraIntrinsics
+from geoservo.control.gains import Gains
+from geoservo.control.servo_law import SpeedLimits
+from geoservo.lie import SE3
+from geoservo.robot.model import ArmParameters
+from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
+
+MODES = ("pose", "hybrid", "image")
+AVAILABLE_MODES = ("pose",)
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class InitialPose:
+    name: str
+    q: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """``[controller]``: mode, drive, gains and rates.
+
+    ``servo_rate_hz`` defaults to 1000 Hz in torque drive and 250 Hz in
+    velocity drive (the xArm's Cartesian velocity mode limit).
+    """
+
+    mode: str = "pose"
+    drive: str = "torque"
+    gains: Gains = field(default_factory=Gains)
+    servo_rate_hz: float | None = None
+    camera_rate_hz: float = 30.0
+    limits: SpeedLimits = field(default_factory=SpeedLimits)
+
+    @property
+    def servo_rate(self) -> float:
+        if self.servo_rate_hz is not None:
+            return self.servo_rate_hz
+        return 1000.0 if self.drive == "torque" else 250.0
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """``[run]``: when to stop.
+
+    A run converges when the paper's distance ``d < tol_geodesic`` (Algorithm 1)
+    and the plain position and rotation errors are below their tolerances.
+    """
+
+    max_time: float = 30.0
+    tol_geodesic: float = 0.2
+    tol_position: float = 0.0005
+    tol_rotation_deg: float = 0.05
+    snapshot_steps: tuple[int, ...] = (0, 25, 50, 75, 100)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete run description."""
+
+    target_q: tuple[float, ...]
+    initial: tuple[InitialPose, ...]
+    name: str = "scenario"
+    seed: int = 0
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    run: RunSettings = field(default_factory=RunSettings)
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    camera: CameraMount = field(default_factory=CameraMount)
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    model: ArmParameters = field(default_factory=ArmParameters)
+    source: str = "<memory>"
+
+    def with_initial(self, names: list[str]) -> Scenario:
+        """The same scenario restricted to the named initial poses."""
+        chosen = tuple(p for p in self.initial if p.name in names)
+        missing = set(names) - {p.name for p in chosen}
+        if missing:
+            raise ScenarioError(f"initial: no pose named {sorted(missing)}")
+        return replace(self, initial=chosen)
+
+
+# ----- parsing -------------------------------------------------------------
+
+_TOP = {
+    "name",
+    "seed",
+    "target",
+    "initial",
+    "controller",
+    "run",
+    "scene",
+    "camera",
+    "plant",
+    "model",
+}
+
+
+def _check_keys(table: Mapping[str, Any], allowed: set[str], where: str) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ScenarioError(
+            f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(sorted(allowed))}"
+        )
+
+
+def _table(data: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
+    value = data.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ScenarioError(f"{where}{key}: expected a table")
+    return value
+
+
+def _floats(value: Any, where: str, n: int | None = None) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        raise ScenarioError(f"{where}: expected a list of numbers, got {value!r}")
+    out = tuple(float(v) for v in value)
+    if n is not None and len(out) != n:
+        raise ScenarioError(f"{where}: expected {n} values, got {len(out)}")
+    if not all(np.isfinite(out)):
+        raise ScenarioError(f"{where}: values must be finite")
+    return out
+
+
+def _number(value: Any, where: str, positive: bool = True) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        raise ScenarioError(f"{where}: expected a number, got {value!r}")
+    if not np.isfinite(value) or (positive and value <= 0):
+        raise ScenarioError(f"{where}: expected a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _transform(value: Any, where: str) -> SE3:
+    if not isinstance(value, Mapping):
+        raise ScenarioError(f"{where}: expected {{ xyz = [x, y, z], rpy = [r, p, y] }}")
+    _check_keys(value, {"xyz", "rpy"}, where)
+    xyz = _floats(value.get("xyz", [0.0, 0.0, 0.0]), f"{where}.xyz", 3)
+    rpy = _floats(value.get("rpy", [0.0, 0.0, 0.0]), f"{where}.rpy", 3)
+    return SE3.from_xyz_rpy(xyz, rpy)
+
+
+def _gain(value: Any, where: str, n: int) -> np.ndarray:
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value) * np.eye(n)
+    if isinstance(value, list) and value and isinstance(value[0], list):
+        rows = [_floats(r, f"{where}[{i}]", n) for i, r in enumerate(value)]
+        if len(rows) != n:
+            raise ScenarioError(f"{where}: expected a {n}x{n} matrix")
+        return np.array(rows)
+    return np.diag(_floats(value, where, n))
+
+
+def _controller(t: Mapping[str, Any]) -> ControllerSettings:
+    w = "controller."
+    _check_keys(
+        t,
+        {"mode", "drive", "Kp", "KR", "Kd", "servo_rate_hz", "camera_rate_hz", "limits"},
+        "controller",
+    )
+    mode = t.get("mode", "pose")
+    if mode not in MODES:
+        raise ScenarioError(f"controller.mode: must be one of {MODES}, got {mode!r}")
+    if mode not in AVAILABLE_MODES:
+        raise ScenarioError(
+            f"controller.mode: {mode!r} needs the optimal-transport image term, which this "
+            f'version does not have yet; use mode = "pose"'
+        )
+    drive = t.get("drive", "torque")
+    if drive not in ("torque", "velocity"):
+        raise ScenarioError(f"controller.drive: must be 'torque' or 'velocity', got {drive!r}")
+    d = Gains()
+    try:
+        gains = Gains(
+            Kp=_gain(t["Kp"], w + "Kp", 3) if "Kp" in t else d.Kp,
+            KR=_gain(t["KR"], w + "KR", 3) if "KR" in t else d.KR,
+            Kd=_gain(t["Kd"], w + "Kd", 6) if "Kd" in t else d.Kd,
+        )
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    lim_t = _table(t, "limits", w)
+    _check_keys(lim_t, {"joint_speed", "linear_speed", "angular_speed"}, "controller.limits")
+    dl = SpeedLimits()
+    limits = SpeedLimits(
+        **{
+            k: _number(lim_t.get(k, getattr(dl, k)), f"controller.limits.{k}")
+            for k in ("joint_speed", "linear_speed", "angular_speed")
+        }
+    )
+    servo = t.get("servo_rate_hz")
+    return ControllerSettings(
+        mode=mode,
+        drive=drive,
+        gains=gains,
+        servo_rate_hz=None if servo is None else _number(servo, w + "servo_rate_hz"),
+        camera_rate_hz=_number(t.get("camera_rate_hz", 30.0), w + "camera_rate_hz"),
+        limits=limits,
+    )
+
+
+def _run(t: Mapping[str, Any]) -> RunSettings:
+    d = RunSettings()
+    _check_keys(
+        t,
+        {"max_time", "tol_geodesic", "tol_position", "tol_rotation_deg", "snapshot_steps"},
+        "run",
+    )
+    snaps = t.get("snapshot_steps", list(d.snapshot_steps))
+    if not isinstance(snaps, list) or not all(isinstance(s, int) and s >= 0 for s in snaps):
+        raise ScenarioError("run.snapshot_steps: expected a list of non-negative integers")
+    return RunSettings(
+        max_time=_number(t.get("max_time", d.max_time), "run.max_time"),
+        tol_geodesic=_number(t.get("tol_geodesic", d.tol_geodesic), "run.tol_geodesic"),
+        tol_position=_number(t.get("tol_position", d.tol_position), "run.tol_position"),
+        tol_rotation_deg=_number(
+            t.get("tol_rotation_deg", d.tol_rotation_deg), "run.tol_rotation_deg"
+        ),
+        snapshot_steps=tuple(sorted(set(snaps))),
+    )
+
+
+def _scene(t: Mapping[str, Any]) -> SceneSettings:
+    numeric = [
+        "plate_size",
+        "hole_size",
+        "plate_thickness",
+        "plate_distance",
+        "backing_distance",
+        "backing_size",
+    ]
+    _check_keys(t, {*numeric, "feature_pose", "feature_offset"}, "scene")
+    kwargs: dict[str, Any] = {k: _number(t[k], f"scene.{k}") for k in numeric if k in t}
+    if "feature_pose" in t:
+        kwargs["feature_pose"] = _transform(t["feature_pose"], "scene.feature_pose")
+    if "feature_offset" in t:
+        kwargs["feature_offset"] = _transform(t["feature_offset"], "scene.feature_offset")
+    try:
+        return SceneSettings(**kwargs)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
+def _camera(t: Mapping[str, Any]) -> CameraMount:
+    numeric = ["fx", "fy", "cx", "cy", "min_range", "max_range"]
+    _check_keys(t, {*numeric, "width", "height", "hand_eye"}, "camera")
+    d = CameraIntrinsics()
+    kwargs: dict[str, Any] = {}
+    for k in ("width", "height"):
+        if k in t:
+            if not isinstance(t[k], int) or t[k] <= 0:
+                raise ScenarioError(f"camera.{k}: expected a positive integer")
+            kwargs[k] = t[k]
+    for k in numeric:
+        if k in t:
+            kwargs[k] = _number(t[k], f"camera.{k}", positive=k != "min_range")
+    if ("width" in kwargs or "height" in kwargs) and "cx" not in kwargs:
+        kwargs["cx"] = (kwargs.get("width", d.width) - 1) / 2
+    if ("width" in kwargs or "height" in kwargs) and "cy" not in kwargs:
+        kwargs["cy"] = (kwargs.get("height", d.height) - 1) / 2
+    try:
+        intr = CameraIntrinsics(**kwargs)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    mount = CameraMount(intrinsics=intr)
+    if "hand_eye" in t:
+        mount = CameraMount(
+            intrinsics=intr, T_flange_cam=_transform(t["hand_eye"], "camera.hand_eye")
+        )
+    return mount
+
+
+def _plant(t: Mapping[str, Any]) -> PlantSettings:
+    _check_keys(t, {"timestep", "integrator", "armature", "joint_damping", "joint_limits"}, "plant")
+    kwargs: dict[str, Any] = {}
+    if "timestep" in t:
+        kwargs["timestep"] = _number(t["timestep"], "plant.timestep")
+    if "integrator" in t:
+        kwargs["integrator"] = str(t["integrator"])
+    for k in ("armature", "joint_damping"):
+        if k in t:
+            kwargs[k] = _floats(t[k], f"plant.{k}", 6)
+    if "joint_limits" in t:
+        if not isinstance(t["joint_limits"], bool):
+            raise ScenarioError("plant.joint_limits: expected true or false")
+        kwargs["joint_limits"] = t["joint_limits"]
+    try:
+        return PlantSettings(**kwargs)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
+def _model(t: Mapping[str, Any]) -> ArmParameters:
+    _check_keys(t, {"armature", "mass_scale"}, "model")
+    kwargs: dict[str, Any] = {}
+    if "armature" in t:
+        kwargs["armature"] = _floats(t["armature"], "model.armature", 6)
+    if "mass_scale" in t:
+        kwargs["mass_scale"] = _number(t["mass_scale"], "model.mass_scale")
+    try:
+        return ArmParameters(**kwargs)
+    except ValueError as exc:
+        raise ScenarioError(f"model.{exc}") from exc
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario` (clear errors by field)."""
+    _check_keys(data, _TOP, "scenario")
+    target = _table(data, "target", "")
+    if "q" not in target:
+        raise ScenarioError("target.q: missing; give the 6 target joint angles (rad)")
+    _check_keys(target, {"q"}, "target")
+    target_q = _floats(target["q"], "target.q", 6)
+    initial_raw = data.get("initial")
+    if not isinstance(initial_raw, list) or not initial_raw:
+        raise ScenarioError("initial: missing; add at least one [[initial]] table with name and q")
+    initial = []
+    for i, item in enumerate(initial_raw):
+        where = f"initial[{i}]"
+        if not isinstance(item, Mapping):
+            raise ScenarioError(f"{where}: expected a table with name and q")
+        _check_keys(item, {"name", "q"}, where)
+        name = item.get("name", f"pose{i + 1}")
+        if not isinstance(name, str) or not name.isidentifier():
+            raise ScenarioError(f"{where}.name: expected a simple name (letters, digits, _)")
+        if "q" not in item:
+            raise ScenarioError(f"{where}.q: missing; give 6 joint angles (rad)")
+        initial.append(InitialPose(name, _floats(item["q"], f"{where}.q", 6)))
+    names = [p.name for p in initial]
+    if len(set(names)) != len(names):
+        raise ScenarioError("initial: pose names must be unique")
+    seed = data.get("seed", 0)
+    if not isinstance(seed, int):
+        raise ScenarioError("seed: expected an integer")
+    return Scenario(
+        target_q=target_q,
+        initial=tuple(initial),
+        name=str(data.get("name", Path(source).stem)),
+        seed=seed,
+        controller=_controller(_table(data, "controller", "")),
+        run=_run(_table(data, "run", "")),
+        scene=_scene(_table(data, "scene", "")),
+        camera=_camera(_table(data, "camera", "")),
+        plant=_plant(_table(data, "plant", "")),
+        model=_model(_table(data, "model", "")),
+        source=source,
+    )
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    """Read a scenario file; ``None`` loads the paper's (shipped as ``paper.toml``)."""
+    if path is None:
+        text = (resources.files("geoservo") / "scenarios" / "paper.toml").read_text()
+        source = "paper.toml"
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise ScenarioError(f"scenario file not found: {p}")
+        text = p.read_text()
+        source = str(p)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
+    return parse_scenario(data, source)

@@ -1,0 +1,209 @@
+"""Algorithm 1, the servo loop, written once against the hardware interfaces.
+
+Two clocks (SPEC 4b): the pose law runs on joint state at the servo rate;
+depth frames (and, with the image term, the OT update) come at the camera
+rate. On each camera frame the loop records one row of the trajectory; the
+loop time of a row is the wall time of reading the depth frame, updating the
+image term and computing the command (what the paper reports as 300 ms).
+The loop stops when the paper's distance and the plain errors are all below
+their tolerances (Algorithm 1), or at ``max_time``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from geoservo.control.servo_law import Command, LawState, ServoLaw
+from geoservo.dynamics.port_hamiltonian import hamiltonian
+from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
+from geoservo.lie import SE3
+from geoservo.metrics import PoseDistance, pose_distance
+from geoservo.robot.model import ArmModel, compute_terms, potential_energy
+
+log = logging.getLogger(__name__)
+FloatArray = NDArray[np.float64]
+
+
+class Pacer(Protocol):
+    """Keeps the loop's period: the simulator advances time, hardware sleeps."""
+
+    def now(self) -> float: ...
+
+    def wait(self, duration: float) -> None: ...
+
+
+class RealTimePacer:
+    """Sleeps to hold a period on the wall clock."""
+
+    def __init__(self) -> None:
+        self._next: float | None = None
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def wait(self, duration: float) -> None:
+        t = time.monotonic()
+        self._next = t + duration if self._next is None else self._next + duration
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            self._next = time.monotonic()
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Rates, stop rule and snapshots of one servo run.
+
+    Attributes:
+        servo_rate_hz: pose-law rate.
+        camera_rate_hz: depth-frame rate.
+        max_time: stop after this many seconds (s).
+        tol_geodesic, tol_position, tol_rotation_deg: convergence tolerances.
+        snapshot_steps: camera-frame indices whose depth images are kept.
+    """
+
+    servo_rate_hz: float = 1000.0
+    camera_rate_hz: float = 30.0
+    max_time: float = 30.0
+    tol_geodesic: float = 0.2
+    tol_position: float = 0.0005
+    tol_rotation_deg: float = 0.05
+    snapshot_steps: tuple[int, ...] = (0, 25, 50, 75, 100)
+
+    def converged(self, dist: PoseDistance) -> bool:
+        return (
+            dist.geodesic < self.tol_geodesic
+            and dist.position_error < self.tol_position
+            and np.degrees(dist.rotation_error) < self.tol_rotation_deg
+        )
+
+
+@dataclass
+class RunLog:
+    """Per-camera-frame trajectory of one run (lists, turned into arrays by :meth:`arrays`)."""
+
+    name: str
+    rows: dict[str, list[FloatArray | float]] = field(default_factory=dict)
+    depth: list[FloatArray] = field(default_factory=list)
+    depth_t: list[float] = field(default_factory=list)
+    depth_step: list[int] = field(default_factory=list)
+    converged: bool = False
+    steps: int = 0
+    saturated_steps: int = 0
+
+    def append(self, **values: FloatArray | float) -> None:
+        for k, v in values.items():
+            self.rows.setdefault(k, []).append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """``{name}_{key}`` arrays in the trajectories.npz layout."""
+        out = {f"{self.name}_{k}": np.asarray(v) for k, v in self.rows.items()}
+        if self.depth:
+            out[f"{self.name}_depth"] = np.asarray(self.depth, dtype=np.float32)
+            out[f"{self.name}_depth_t"] = np.asarray(self.depth_t)
+            out[f"{self.name}_depth_step"] = np.asarray(self.depth_step)
+        return out
+
+    def last(self, key: str) -> float:
+        return float(np.asarray(self.rows[key][-1]))
+
+
+def _send(arm: Arm, cmd: Command) -> None:
+    if cmd.drive == "torque":
+        arm.send_joint_torque(cmd.tau)
+    else:
+        arm.send_body_velocity(cmd.twist)
+
+
+def run_servo(
+    name: str,
+    arm: Arm,
+    camera: DepthCamera,
+    pacer: Pacer,
+    model: ArmModel,
+    target: SE3,
+    law: ServoLaw,
+    settings: LoopSettings,
+    on_frame: Callable[[int, RunLog], None] | None = None,
+) -> RunLog:
+    """Servo the arm to ``target`` (Algorithm 1); returns the recorded trajectory.
+
+    The arm must already be connected. On any exception the arm is stopped
+    before the exception propagates.
+    """
+    data = model.create_data()
+    run = RunLog(name)
+    law_state = LawState()
+    dt = 1.0 / settings.servo_rate_hz
+    frame_period = 1.0 / settings.camera_rate_hz
+    t0 = pacer.now()
+    next_frame = t0
+    frame_index = 0
+    snapshots = set(settings.snapshot_steps)
+    last_frame: DepthFrame | None = None
+    try:
+        while True:
+            now = pacer.now()
+            on_camera = now >= next_frame - 1e-9
+            wall0 = time.perf_counter()
+            if on_camera:
+                last_frame = camera.read_depth()
+            js = arm.read_joint_state()
+            terms = compute_terms(model, data, js.q, js.qd)
+            cmd, law_state = law.step(terms, target, law_state)
+            if on_camera:
+                loop_ms = 1e3 * (time.perf_counter() - wall0)
+                dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
+                run.append(
+                    t=now - t0,
+                    q=js.q,
+                    qd=js.qd,
+                    T_base_flange=terms.T_base_flange.matrix.copy(),
+                    u=cmd.u,
+                    u_ES=cmd.u_ES,
+                    u_DI=cmd.u_DI,
+                    H=hamiltonian(terms, potential_energy(model, data, js.q)),
+                    H_d=cmd.H_d,
+                    geodesic=dist.geodesic,
+                    delta_p=dist.delta_p,
+                    delta_R=dist.delta_R,
+                    position_error=dist.position_error,
+                    rotation_error=dist.rotation_error,
+                    kinetic=terms.kinetic_energy,
+                    sigma_min=terms.sigma_min,
+                    loop_ms=loop_ms,
+                )
+                if frame_index in snapshots and last_frame is not None:
+                    run.depth.append(last_frame.depth.astype(np.float32))
+                    run.depth_t.append(now - t0)
+                    run.depth_step.append(frame_index)
+                if on_frame is not None:
+                    on_frame(frame_index, run)
+                frame_index += 1
+                next_frame += frame_period
+                if settings.converged(dist):
+                    run.converged = True
+                    break
+                if now - t0 >= settings.max_time:
+                    break
+            run.saturated_steps += int(cmd.saturated)
+            _send(arm, cmd)
+            pacer.wait(dt)
+    except BaseException:
+        arm.stop()
+        raise
+    arm.stop()
+    if last_frame is not None and (not run.depth_step or run.depth_step[-1] != frame_index - 1):
+        run.depth.append(last_frame.depth.astype(np.float32))
+        run.depth_t.append(float(run.rows["t"][-1]))
+        run.depth_step.append(frame_index - 1)
+    run.steps = frame_index
+    return run
