@@ -226,8 +226,13 @@ class ArmTerms:
 
     @property
     def kinetic_energy(self) -> float:
-        """``1/2 p^T Mt^-1 p = 1/2 xi^T Mt xi`` (J), eq. (hamil-KE)."""
-        return 0.5 * float(self.xi @ self.Mt @ self.xi)
+        """Kinetic energy (J), eq. (kinetic) / (hamil-KE).
+
+        ``1/2 p^T Mt^-1 p = 1/2 xi^T Mt xi = 1/2 qd^T M qd`` wherever ``J_b`` is
+        invertible; evaluated in the joint form, which stays exact near a
+        singularity, where ``Mt`` is built from the damped inverse.
+        """
+        return 0.5 * float(self.qd @ self.M @ self.qd)
 
 
 def compute_terms(model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike) -> ArmTerms:

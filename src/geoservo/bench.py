@@ -1,0 +1,154 @@
+"""``geoservo bench``: medians of the loop's parts, each beside a peer from the same run.
+
+* controller step: ``compute_terms`` (pinocchio) + the pose law, against the
+  same quantities computed with the paper's product-of-exponentials in numpy
+  (the authors' approach) as the peer;
+* one simulator control period (servo step incl. MuJoCo RK4 physics);
+* one 640x480 depth render (MuJoCo EGL) and one camera-rate frame of the loop;
+* the transport solvers against POT, when ``geoservo.transport.bench`` is present.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _median_ms(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(samples))
+
+
+def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, Any]]:
+    """Run all benchmarks; returns rows with ``name``, ``median_ms``, ``peer``, ``ratio``."""
+    from geoservo.control.servo_law import LawState, ServoLaw
+    from geoservo.lie import SE3
+    from geoservo.robot.model import (
+        ArmModel,
+        compute_terms,
+        damped_inverse,
+        default_urdf_path,
+        forward_kinematics,
+    )
+    from geoservo.robot.poe import ProductOfExponentials
+    from geoservo.scenario import load_scenario
+    from geoservo.sim.simulator import Simulator
+
+    if quick:
+        repeats = max(10, repeats // 10)
+    scenario = load_scenario()
+    model = ArmModel.build()
+    data = model.create_data()
+    q = np.asarray(scenario.initial[0].q)
+    qd = np.full(6, 0.1)
+    target = forward_kinematics(model, data, np.asarray(scenario.target_q))
+    law = ServoLaw(effort_limits=model.effort_limits)
+    state = LawState()
+    poe = ProductOfExponentials.from_urdf(default_urdf_path())
+
+    def controller_step() -> None:
+        terms = compute_terms(model, data, q, qd)
+        law.step(terms, target, state)
+
+    def poe_kinematics() -> None:
+        g = poe.forward_kinematics(q)
+        J = poe.body_jacobian(q)
+        damped_inverse(J)
+        SE3(g.matrix)
+
+    rows: list[dict[str, Any]] = []
+    ours = _median_ms(controller_step, repeats)
+    peer = _median_ms(poe_kinematics, repeats)
+    rows.append(
+        {
+            "name": "controller step (pinocchio terms + pose law)",
+            "median_ms": ours,
+            "peer": "PoE FK + J_b + damped inverse only, numpy",
+            "peer_median_ms": peer,
+            "ratio": peer / ours,
+        }
+    )
+    sim = Simulator()
+    sim.reset(q)
+    tau = np.zeros(6)
+
+    def sim_period() -> None:
+        js = sim.joint_state()
+        terms = compute_terms(model, data, js.q, js.qd)
+        cmd, _ = law.step(terms, target, state)
+        sim.set_torque(cmd.tau)
+        sim.advance(sim.model.opt.timestep)
+
+    def physics_only() -> None:
+        sim.set_torque(tau)
+        sim.advance(sim.model.opt.timestep)
+
+    ours = _median_ms(sim_period, repeats)
+    peer = _median_ms(physics_only, repeats)
+    rows.append(
+        {
+            "name": "simulator servo period (1 ms: state + law + RK4 step)",
+            "median_ms": ours,
+            "peer": "MuJoCo RK4 step alone",
+            "peer_median_ms": peer,
+            "ratio": peer / ours,
+        }
+    )
+    n_render = max(5, repeats // 10)
+    render = _median_ms(sim.render_depth, n_render)
+    rows.append(
+        {
+            "name": "depth render 640x480 (MuJoCo EGL)",
+            "median_ms": render,
+            "peer": "one 30 Hz camera period",
+            "peer_median_ms": 1e3 / 30,
+            "ratio": (1e3 / 30) / render,
+        }
+    )
+    period_steps = 33
+
+    def camera_period() -> None:
+        sim.render_depth()
+        for _ in range(period_steps):
+            sim_period()
+
+    sim_ms = _median_ms(camera_period, max(3, repeats // 40), warmup=1)
+    rows.append(
+        {
+            "name": "one camera period of simulation (render + 33 servo periods)",
+            "median_ms": sim_ms,
+            "peer": "real time (33.3 ms)",
+            "peer_median_ms": 1e3 / 30,
+            "ratio": (1e3 / 30) / sim_ms,
+        }
+    )
+    sim.close()
+    try:
+        from geoservo.transport.bench import run_transport_benchmarks
+    except ImportError:
+        log.info("transport benchmarks not available")
+    else:
+        rows.extend(run_transport_benchmarks(repeats=max(3, repeats // 40), quick=quick))
+    return rows
+
+
+def format_bench(rows: list[dict[str, Any]]) -> str:
+    lines = [f"{'benchmark':<62} {'median ms':>10} {'peer ms':>10} {'peer/ours':>9}  peer"]
+    for r in rows:
+        lines.append(
+            f"{r['name']:<62} {r['median_ms']:>10.3f} {r.get('peer_median_ms', float('nan')):>10.3f} "
+            f"{r.get('ratio', float('nan')):>9.2f}  {r.get('peer', '')}"
+        )
+    return "\n".join(lines)
