@@ -106,6 +106,14 @@ class RealSenseError(HardwareError):
     """The RealSense SDK failed to start a stream or delivered an unusable frame."""
 
 
+class NotConnectedError(HardwareError, AttributeError):
+    """A device property that is known only once connected was read before ``connect()``.
+
+    Also an ``AttributeError``, so that ``isinstance(camera, DepthCamera)``
+    (a runtime protocol check, which probes the attributes) works before connecting.
+    """
+
+
 class RecordingError(ValueError):
     """A recorded depth file is missing a key or holds arrays of the wrong shape."""
 

@@ -47,7 +47,10 @@ class GuardedArm:
         dry_run: connect and read state, but only log motion commands.
         log: logger for commands, refusals and stops.
         jacobian: ``q (6,) rad -> J_b (6, 6)`` body Jacobian; enables the
-            joint-speed limit (without it only the Cartesian limits apply).
+            joint-speed limit (without it only the Cartesian limits apply). It is
+            evaluated at the latest state read through :meth:`read_joint_state`
+            (read once on the first command if none was), so read the state
+            through the guard each step.
         forward_kinematics: ``q -> T_base_flange (4, 4)`` (m); enables the
             workspace box.
         clock: monotonic clock of the watchdogs, s.

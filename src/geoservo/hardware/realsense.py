@@ -28,7 +28,7 @@ from typing import Any, Literal, Self
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics, depth_to_metres
-from geoservo.hardware.errors import RealSenseError, require_extra
+from geoservo.hardware.errors import NotConnectedError, RealSenseError, require_extra
 from geoservo.hardware.interfaces import DepthFrame
 
 logger = logging.getLogger(__name__)
@@ -168,14 +168,14 @@ class RealSenseCamera:
     def intrinsics(self) -> CameraIntrinsics:
         """Intrinsics of the depth stream (available after :meth:`connect`)."""
         if self._intrinsics is None:
-            raise RealSenseError("RealSense intrinsics are known only after connect()")
+            raise NotConnectedError("RealSense intrinsics are known only after connect()")
         return self._intrinsics
 
     @property
     def depth_scale(self) -> float:
         """Metres per z16 unit, read from the device (available after :meth:`connect`)."""
         if self._depth_scale is None:
-            raise RealSenseError("RealSense depth scale is known only after connect()")
+            raise NotConnectedError("RealSense depth scale is known only after connect()")
         return self._depth_scale
 
     @property

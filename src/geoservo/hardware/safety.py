@@ -82,7 +82,11 @@ class SafetyConfig:
         loop_period_ms: nominal period between two commands, ms.
         max_overrun_ms: how far past ``loop_period_ms`` a command may come, ms.
         damping: damping ``lambda`` of the least-squares inverse used to estimate
-            joint speeds, ``qd = J^T (J J^T + lambda^2 I)^-1 xi`` (dimensionless).
+            joint speeds, ``qd = J^T (J J^T + lambda^2 I)^-1 xi`` (units of ``J``).
+            Small on purpose: damping underestimates joint speeds by
+            ``lambda^2 / sigma^2`` along a singular value ``sigma``, so a large
+            value would let fast joint motion through near singularities; it
+            only keeps the inverse finite at an exact singularity.
         joint_torque_limit: per-joint torque clip for torque-driven arms, N m
             (``None``: only finiteness is checked).
     """
@@ -97,7 +101,7 @@ class SafetyConfig:
     depth_timeout_ms: float = 500.0
     loop_period_ms: float = 100.0
     max_overrun_ms: float = 400.0
-    damping: float = 1e-3
+    damping: float = 1e-4
     joint_torque_limit: float | None = None
 
     def __post_init__(self) -> None:
@@ -168,7 +172,7 @@ def check_finite(cmd: ArrayLike, name: str = "command", size: int | None = 6) ->
     return arr
 
 
-def dls_inverse(J: ArrayLike, damping: float = 1e-3) -> FloatArray:
+def dls_inverse(J: ArrayLike, damping: float = 1e-4) -> FloatArray:
     """Damped least-squares inverse ``J^T (J J^T + damping^2 I)^-1`` of a (6, n) Jacobian."""
     Jm = np.asarray(J, dtype=np.float64)
     m = Jm.shape[0]

@@ -34,14 +34,9 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from geoservo.hardware.errors import (
-    MissingExtraError,
-    UnsafeCommandError,
-    XArmError,
-    require_extra,
-)
+from geoservo.hardware.errors import UnsafeCommandError, XArmError, require_extra
 from geoservo.hardware.interfaces import JointState
-from geoservo.hardware.safety import check_finite
+from geoservo.hardware.safety import SafetyConfig, check_finite
 
 FloatArray = NDArray[np.float64]
 
@@ -164,8 +159,9 @@ class XArmConfig:
             connect. The default zero makes the SDK's tool frame the flange frame,
             which is what geoservo's body twists are expressed in; ``None`` leaves
             the controller's setting alone (then the twists are in that TCP frame).
-        joint_speed_limit: per-joint speed limit, rad/s (used by the safety layer;
-            the authors' pi/20).
+        joint_speed_limit: per-joint speed limit, rad/s (the authors' pi/20); the
+            backend has no kinematic model, so it is enforced by the safety layer:
+            pass :meth:`safety_config` to :class:`~geoservo.hardware.guarded.GuardedArm`.
         linear_speed_limit: the backend saturates ``|v|`` to this, m/s.
         angular_speed_limit: the backend saturates ``|w|`` to this, rad/s.
         command_duration_s: the SDK's ``duration`` of each velocity command, s:
@@ -206,6 +202,19 @@ class XArmConfig:
             raise ValueError(f"xarm.tcp_offset needs 6 values, got {self.tcp_offset}")
         if not (self.command_duration_s >= 0):
             raise ValueError(f"xarm.command_duration_s must be >= 0, got {self.command_duration_s}")
+
+    def safety_config(self, **overrides: Any) -> SafetyConfig:
+        """A :class:`SafetyConfig` with this arm's joint / linear / angular speed limits.
+
+        ``overrides`` are further :class:`SafetyConfig` fields (workspace, watchdogs, ...).
+        """
+        fields: dict[str, Any] = {
+            "joint_speed_limit": self.joint_speed_limit,
+            "linear_speed_limit": self.linear_speed_limit,
+            "angular_speed_limit": self.angular_speed_limit,
+        }
+        fields.update(overrides)
+        return SafetyConfig(**fields)
 
 
 def _default_api_factory() -> Callable[..., Any]:
@@ -486,7 +495,6 @@ class XArmBackend:
 __all__ = [
     "API_CODES",
     "CONTROLLER_ERRORS",
-    "MissingExtraError",
     "XArmBackend",
     "XArmConfig",
     "XArmError",

@@ -1,0 +1,1 @@
+"""Tests of the hardware edge (backends, replay, safety) with SDK fakes."""

@@ -1,0 +1,190 @@
+"""GuardedArm around the xArm backend (fake SDK): limits, stops, dry-run."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from geoservo.camera_model import CameraIntrinsics
+from geoservo.hardware.errors import UnsafeCommandError, WatchdogTripped, XArmError
+from geoservo.hardware.guarded import GuardedArm
+from geoservo.hardware.interfaces import Arm, DepthFrame
+from geoservo.hardware.safety import SafetyConfig
+from geoservo.hardware.xarm import XArmBackend, XArmConfig
+
+from .fakes import FakeXArmAPI, fake_factory
+
+ZERO = [0.0] * 6
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make(
+    dry_run: bool = False, clock: FakeClock | None = None, **kwargs: object
+) -> tuple[GuardedArm, list[FakeXArmAPI]]:
+    made, factory = fake_factory(**kwargs)
+    backend = XArmBackend(XArmConfig(ip="192.168.1.185"), factory, sleep=lambda s: None)
+    guard = GuardedArm(backend, SafetyConfig(), dry_run=dry_run, clock=clock or FakeClock())
+    return guard, made
+
+
+def _tail(api: FakeXArmAPI) -> list[tuple[str, object]]:
+    return [(c.name, c.args[0] if c.args else None) for c in api.calls[-2:]]
+
+
+def _sent(api: FakeXArmAPI) -> np.ndarray:
+    return np.array([c.args[0] for c in api.velocity_calls()])
+
+
+def test_guarded_is_an_arm() -> None:
+    guard, _ = make()
+    assert isinstance(guard, Arm)
+    assert guard.drives == frozenset({"velocity"})
+
+
+def test_commands_within_limits_in_mm_per_s_and_clean_exit() -> None:
+    guard, made = make()
+    with guard:
+        for _ in range(12):
+            guard.send_body_velocity(np.array([0.5, 0.5, 0.0, 0.0, 0.0, 2.0]))
+    api = made[0]
+    sent = _sent(api)
+    lin_mm = np.linalg.norm(sent[:, :3], axis=1)
+    ang = np.linalg.norm(sent[:, 3:], axis=1)
+    assert np.all(lin_mm <= 50.0 + 1e-9)  # 0.05 m/s in the SDK's mm/s
+    assert np.all(ang <= 0.2 + 1e-12)
+    assert len(sent) == 12 + 2  # 12 commands, then zero from stop() and from disconnect()
+    assert np.all(np.diff(lin_mm[:12]) >= -1e-9), "ramps up under the rate limit"
+    assert lin_mm[0] == pytest.approx(10.0)  # max_linear_delta 0.01 m/s per step
+    assert lin_mm[11] == pytest.approx(50.0)
+    assert _tail(api) == [("vc_set_cartesian_velocity", ZERO), ("disconnect", None)]
+    # the setup ran before the first motion command
+    names = api.names()
+    i = names.index("vc_set_cartesian_velocity")
+    assert {"clean_error", "motion_enable", "set_mode", "set_state"} <= set(names[:i])
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, ValueError])
+def test_any_exception_stops_and_disconnects(exc: type[BaseException]) -> None:
+    guard, made = make()
+    with pytest.raises(exc), guard:
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+        raise exc()
+    api = made[0]
+    assert _tail(api) == [("vc_set_cartesian_velocity", ZERO), ("disconnect", None)]
+    assert api.velocity == ZERO and not api.connected
+
+
+def test_nan_command_stops_arm_and_raises() -> None:
+    guard, made = make()
+    with pytest.raises(UnsafeCommandError, match="non-finite"), guard:
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+        guard.send_body_velocity(np.array([0.01, np.nan, 0, 0, 0, 0]))
+    api = made[0]
+    sent = _sent(api)
+    assert np.all(np.isfinite(sent))
+    assert list(sent[1]) == ZERO, "the NaN command was replaced by a stop"
+    assert api.names()[-1] == "disconnect"
+
+
+def _frame(index: int) -> DepthFrame:
+    return DepthFrame(t=0.0, depth=np.zeros((4, 4)), intrinsics=CameraIntrinsics(), index=index)
+
+
+def test_watchdog_trip_stops_arm() -> None:
+    clock = FakeClock()
+    guard, made = make(clock=clock)
+    with pytest.raises(WatchdogTripped, match="depth"), guard:
+        guard.feed_depth(_frame(1))
+        clock.t += 0.1
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+        clock.t += 0.3
+        guard.feed_depth(_frame(1))  # the same frame again: the camera has stalled
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+        clock.t += 0.3  # 600 ms since the last new frame
+        guard.send_body_velocity(np.array([0.02, 0, 0, 0, 0, 0]))
+    api = made[0]
+    sent = _sent(api)
+    assert len(sent) >= 3 and list(sent[-1]) == ZERO
+    assert list(sent[2]) == ZERO, "the command after the trip was a stop"
+    assert api.names()[-1] == "disconnect"
+
+
+def test_check_watchdogs_stops_arm() -> None:
+    clock = FakeClock()
+    guard, made = make(clock=clock)
+    with guard:
+        guard.feed_depth(_frame(1))
+        clock.t += 1.0
+        with pytest.raises(WatchdogTripped):
+            guard.check_watchdogs()
+        assert made[0].velocity_calls()[-1].args[0] == ZERO
+
+
+def test_dry_run_never_forwards_motion(caplog: pytest.LogCaptureFixture) -> None:
+    guard, made = make(dry_run=True)
+    with caplog.at_level(logging.INFO, logger="geoservo.hardware.guarded"), guard:
+        st = guard.read_joint_state()
+        assert st.q.shape == (6,)
+        for _ in range(3):
+            guard.send_body_velocity(np.array([0.02, 0, 0, 0, 0, 0.1]))
+    api = made[0]
+    assert "get_joint_states" in api.names() and "set_mode" in api.names()
+    for c in api.velocity_calls():
+        assert c.args[0] == ZERO, "dry run forwarded a motion command"
+    assert guard.commands_sent == 0
+    msgs = [r.getMessage() for r in caplog.records if "dry-run: would send" in r.getMessage()]
+    assert len(msgs) == 3
+    assert guard.last_command is not None and guard.last_command.xi[0] == pytest.approx(0.02)
+
+
+def test_joint_limit_with_jacobian() -> None:
+    made, factory = fake_factory()
+    backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
+    cfg = SafetyConfig(max_linear_delta=1.0, max_angular_delta=1.0)
+    J = 0.1 * np.eye(6)
+    guard = GuardedArm(backend, cfg, jacobian=lambda q: J, clock=FakeClock())
+    with guard:
+        guard.read_joint_state()
+        guard.send_body_velocity(np.array([0.04, 0, 0, 0, 0, 0]))
+    sent = _sent(made[0])[0]
+    qd = np.linalg.solve(J, np.concatenate([sent[:3] / 1000.0, sent[3:]]))
+    assert np.max(np.abs(qd)) == pytest.approx(np.pi / 20, rel=1e-4)
+    assert guard.last_command is not None and guard.last_command.binding == "joint"
+
+
+def test_workspace_with_forward_kinematics() -> None:
+    made, factory = fake_factory()
+    backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
+    T = np.eye(4)
+    T[:3, 3] = (0.0, 0.0, 0.8995)  # just under the ceiling of the box (z <= 0.9 m)
+    guard = GuardedArm(backend, forward_kinematics=lambda q: T, clock=FakeClock())
+    with guard:
+        guard.send_body_velocity(np.array([0, 0, 0.01, 0, 0, 0]))  # up: refused
+        guard.send_body_velocity(np.array([0, 0, -0.01, 0, 0, 0]))  # down: allowed
+    sent = _sent(made[0])
+    assert list(sent[0]) == ZERO
+    assert sent[1][2] == pytest.approx(-10.0)
+
+
+def test_failed_send_stops_and_raises() -> None:
+    guard, made = make(fail={"vc_set_cartesian_velocity": 3})
+    with pytest.raises(XArmError, match="code 3"), guard:
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+    api = made[0]
+    assert api.names()[-1] == "disconnect" and not api.connected
+    assert "set_state" in api.names()[-6:], "fell back to set_state(4) when zero velocity failed"
+
+
+def test_torque_not_offered_by_velocity_arm() -> None:
+    guard, _ = make()
+    with guard, pytest.raises(NotImplementedError):
+        guard.send_joint_torque(np.zeros(6))
