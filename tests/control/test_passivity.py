@@ -1,4 +1,4 @@
-"""The pose law: gradient structure, H_d, Theorem 1 along the simulated closed loop, singularities."""
+"""The pose law: gradient structure, H_d, Theorem 1 along the closed loop, singularities."""
 
 from __future__ import annotations
 

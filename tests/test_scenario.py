@@ -1,0 +1,111 @@
+"""Scenario validation: bad input exits non-zero with one clear line naming the field."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from geoservo.cli import main
+from geoservo.scenario import ScenarioError, load_scenario, parse_scenario
+
+MINIMAL = """
+[target]
+q = [2.097886, 0.724312, -0.839503, 2.169444, 1.516691, -3.031637]
+[[initial]]
+name = "pose1"
+q = [1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290]
+"""
+
+
+def test_default_scenario_is_the_papers() -> None:
+    s = load_scenario()
+    assert [p.name for p in s.initial] == ["pose1", "pose2", "pose3", "pose4"]
+    assert s.controller.mode == "pose" and s.controller.drive == "torque"
+    assert s.controller.servo_rate == 1000.0 and s.controller.camera_rate_hz == 30.0
+
+
+def test_minimal_scenario_gets_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "s.toml"
+    f.write_text(MINIMAL)
+    s = load_scenario(f)
+    assert s.name == "s" and len(s.initial) == 1
+    assert s.scene.plate_distance == 0.30
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        ("[controller]\nspeed = 3\n", "controller: unknown key 'speed'"),
+        ("[camera]\nfov = 60\n", "camera: unknown key 'fov'"),
+        ("[controller]\nmode = 'hybrid'\n", "controller.mode"),
+        ("[controller]\nmode = 'fast'\n", "controller.mode"),
+        ("[controller]\ndrive = 'position'\n", "controller.drive"),
+        ("[controller]\nKp = [1, 2]\n", "controller.Kp"),
+        ("[controller]\nKd = [1, 1, 1, 1, 1, -1]\n", "controller.Kd"),
+        (
+            "[scene]\nfeature_offset = { xyz = [0, 0], rpy = [0, 0, 0] }\n",
+            "scene.feature_offset.xyz",
+        ),
+        ("[scene]\nhole_size = 0.5\n", "scene.hole_size"),
+        ("[plant]\ntimestep = 0.01\n", "plant.timestep"),
+        ("[run]\nmax_time = -1\n", "run.max_time"),
+    ],
+)
+def test_bad_keys_and_values_name_the_field(extra: str, field: str) -> None:
+    import tomllib
+
+    with pytest.raises(ScenarioError, match=field.replace(".", r"\.").replace("[", r"\[")):
+        parse_scenario(tomllib.loads(MINIMAL + extra))
+
+
+def test_unknown_top_level_key() -> None:
+    import tomllib
+
+    with pytest.raises(ScenarioError, match="scenario: unknown key 'colour'"):
+        parse_scenario(tomllib.loads("colour = 'red'\n" + MINIMAL))
+
+
+def test_wrong_length_joint_vector() -> None:
+    import tomllib
+
+    text = MINIMAL.replace(
+        "q = [1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290]", "q = [1.7, 0.2]"
+    )
+    with pytest.raises(ScenarioError, match=r"initial\[0\]\.q: expected 6 values"):
+        parse_scenario(tomllib.loads(text))
+
+
+def _cli_error(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) -> str:
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    out = tmp_path / "out"
+    code = main(["run", "--scenario", str(f), "--out", str(out), "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("geoservo: error: ")
+    assert not out.exists()  # nothing written half-way
+    return err[0]
+
+
+def test_cli_unknown_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert "unknown key 'gain'" in _cli_error(
+        tmp_path, MINIMAL + "[controller]\ngain = 1\n", capsys
+    )
+
+
+def test_cli_joints_beyond_limits(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = MINIMAL.replace("-0.839503", "0.5")
+    line = _cli_error(tmp_path, text, capsys)
+    assert "target.q: joint 3" in line and "outside its limits" in line
+
+
+def test_cli_feature_not_in_view(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = MINIMAL + "[scene]\nfeature_pose = { xyz = [1.0, 1.0, 1.0], rpy = [0, 0, 0] }\n"
+    assert "scene.feature_pose" in _cli_error(tmp_path, text, capsys)
+
+
+def test_cli_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["run", "--scenario", str(tmp_path / "nope.toml"), "--out", str(tmp_path)])
+    assert code == 2
+    assert "scenario file not found" in capsys.readouterr().err
