@@ -239,22 +239,18 @@ _FIG5_PANELS: tuple[_Panel, ...] = (
     _Panel(
         "b",
         "fig5b_delta_p.png",
-        _draw_scalar(
-            "delta_p", r"$\delta_p(g_t, g^*)$ (dimensionless)", r"(b) position term $\delta_p$"
-        ),
+        _draw_scalar("delta_p", r"$\delta_p(g_t, g^*)$ (dimensionless)", r"(b) position term $\delta_p$"),
     ),
     _Panel(
         "c",
         "fig5c_delta_R.png",
-        _draw_scalar(
-            "delta_R", r"$\delta_R(g_t, g^*)$ (dimensionless)", r"(c) rotation term $\delta_R$"
-        ),
+        _draw_scalar("delta_R", r"$\delta_R(g_t, g^*)$ (dimensionless)", r"(c) rotation term $\delta_R$"),
     ),
     _Panel("d", "fig5d_input.png", _draw_input, n_axes=2),
     _Panel(
         "e",
         "fig5e_kinetic.png",
-        _draw_scalar("kinetic", r"$E = \frac{1}{2} p^T M_t^{-1} p$ (J)", "(e) kinetic energy"),
+        _draw_scalar("kinetic", r"kinetic energy $E_t$ (J)", "(e) kinetic energy"),
     ),
 )
 
@@ -293,6 +289,8 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
             fig, axs = plt.subplots(panel.n_axes, 1, figsize=(5.0, 5.2), sharex=True)
             axes = list(axs)
         if panel.draw(traj, names, colours, axes, True):
+            for ax in axes[:-1]:
+                ax.set_xlabel("")  # shared time axis: label only the bottom one
             written.append(_save(fig, out_dir / panel.file))
         else:
             plt.close(fig)
@@ -413,7 +411,8 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
 
     Each panel shows the target depth map (``target_depth``, m) in grayscale with the
     current frame (``N_depth[k]``, m) over it as a semi-transparent colour map (one
-    colour scale for all panels, colour bar in m) and the current frame's depth edges
+    colour scale for all panels, from the 2nd to the 95th percentile of the valid
+    depths, colour bar in m) and the current frame's depth edges
     (jumps of more than 2 cm or 5 % of the depth range) in magenta, so that the shift
     of the feature against the target shows. Invalid pixels (0 or non-finite) are
     transparent (white where both maps are invalid). Panels are titled with the
@@ -439,7 +438,7 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
     frames = [_valid_depth(depth[i]) for i in range(k)]
     valid = np.concatenate([f.compressed() for f in [tgt, *frames]])
     if valid.size:
-        vmin, vmax = (float(v) for v in np.percentile(valid, [2.0, 98.0]))
+        vmin, vmax = (float(v) for v in np.percentile(valid, [2.0, 95.0]))
     else:
         vmin, vmax = 0.0, 1.0
     if vmax <= vmin:
@@ -455,7 +454,9 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
         nrows, ncols, figsize=(panel_w * ncols + 1.2, panel_h * nrows + 0.4), squeeze=False
     )
     transparent = (0.0, 0.0, 0.0, 0.0)
-    gray = plt.get_cmap("gray").with_extremes(bad=transparent)
+    # Gray from near-black to light gray, so that the farthest depth stays distinct
+    # from the white shown where neither map has a valid pixel.
+    gray = ListedColormap(plt.get_cmap("gray")(np.linspace(0.05, 0.8, 256))).with_extremes(bad=transparent)
     colour = plt.get_cmap("turbo").with_extremes(bad=transparent)
     edge_cmap = ListedColormap([EDGE_COLOUR]).with_extremes(bad=transparent)
     grow = int(np.ceil(w / (panel_w * DPI)))
@@ -483,12 +484,14 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
             title += f" (step {int(steps[i])})"
         ax.set_title(title, fontsize="medium")
     cbar = fig.colorbar(
-        ScalarMappable(norm=norm, cmap=colour), ax=axs.ravel().tolist(), shrink=0.85, pad=0.02
+        ScalarMappable(norm=norm, cmap=colour),
+        ax=axs.ravel().tolist(),
+        shrink=0.85,
+        pad=0.02,
+        extend="both",
     )
     cbar.set_label("depth (m)")
-    fig.suptitle(
-        f"Fig. 4 ({name}): depth frame (colour, its edges magenta) over the target depth (gray)"
-    )
+    fig.suptitle(f"Fig. 4 ({name}): depth frame (colour, its edges magenta) over the target depth (gray)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"fig4_{name}.png"
@@ -602,7 +605,7 @@ def write_all_figures(traj: Trajectories, out_dir: Path) -> list[Path]:
         try:
             result = fn()
         except MissingDataError as exc:
-            logger.warning("%s skipped: %s", what, exc.args[0] if exc.args else exc)
+            logger.warning("%s; skipped", exc.args[0] if exc.args else f"{what}: missing data")
             return
         written.extend(result if isinstance(result, list) else [result])
 
