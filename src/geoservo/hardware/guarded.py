@@ -18,13 +18,12 @@ import logging
 import time
 from collections.abc import Callable
 from types import TracebackType
-from typing import Self
 
 import numpy as np
 from numpy.typing import NDArray
 
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError
-from geoservo.hardware.interfaces import Arm, DepthFrame, JointState
+from geoservo.hardware.interfaces import Arm, DepthFrame, Device, JointState
 from geoservo.hardware.safety import (
     LimitedTwist,
     SafetyConfig,
@@ -38,7 +37,7 @@ FloatArray = NDArray[np.float64]
 _LOG = logging.getLogger(__name__)
 
 
-class GuardedArm:
+class GuardedArm(Device):
     """An :class:`Arm` that enforces :class:`SafetyConfig` on another arm.
 
     Args:
@@ -111,10 +110,6 @@ class GuardedArm:
         self.monitor.reset()
         if first is not None:
             raise first
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
 
     def __exit__(
         self,

@@ -52,6 +52,33 @@ class DepthFrame:
     index: int = 0
 
 
+class Device:
+    """Mixin for a connectable device: ``with dev:`` connects, and disconnects on exit.
+
+    Subclasses implement ``connect`` and ``disconnect``; ``disconnect`` must
+    leave the hardware safe (an arm at rest) whether or not an exception is
+    propagating.
+    """
+
+    def connect(self) -> None:
+        raise NotImplementedError
+
+    def disconnect(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+
 @runtime_checkable
 class Arm(Protocol):
     """A 6-DOF arm: read joint state, command torque or flange body velocity.

@@ -22,14 +22,14 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import ModuleType, TracebackType
-from typing import Any, Literal, Self
+from types import ModuleType
+from typing import Any, Literal
 
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics, depth_to_metres
 from geoservo.hardware.errors import NotConnectedError, RealSenseError, require_extra
-from geoservo.hardware.interfaces import DepthFrame
+from geoservo.hardware.interfaces import DepthFrame, Device
 
 logger = logging.getLogger(__name__)
 
@@ -139,7 +139,7 @@ def build_filters(rs: Any, config: RealSenseConfig) -> list[tuple[str, Any]]:
     return chain
 
 
-class RealSenseCamera:
+class RealSenseCamera(Device):
     """A :class:`~geoservo.hardware.interfaces.DepthCamera` on an Intel RealSense.
 
     Args:
@@ -282,18 +282,6 @@ class RealSenseCamera:
                 pipeline.stop()
             except RuntimeError as exc:
                 logger.warning("RealSense pipeline.stop() failed: %s", exc)
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.disconnect()
 
 
 __all__ = ["RealSenseCamera", "RealSenseConfig", "build_filters"]

@@ -28,15 +28,14 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from types import TracebackType
-from typing import Any, Literal, Self
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
 from geoservo.hardware.errors import EndOfRecording, RecordingError
-from geoservo.hardware.interfaces import DepthFrame
+from geoservo.hardware.interfaces import DepthFrame, Device
 
 FloatArray = NDArray[np.float64]
 
@@ -192,7 +191,7 @@ def _expand(source: str | Path | Iterable[str | Path]) -> list[Path]:
     return paths
 
 
-class ReplayCamera:
+class ReplayCamera(Device):
     """A :class:`~geoservo.hardware.interfaces.DepthCamera` that plays npz recordings.
 
     Args:
@@ -322,18 +321,6 @@ class ReplayCamera:
         depth = depth_to_metres(fr.raw, fr.depth_scale)
         self._next = k + 1
         return DepthFrame(t=t, depth=depth, intrinsics=fr.intrinsics, index=k)
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.disconnect()
 
 
 def save_recording(

@@ -29,13 +29,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from math import pi
 from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo.hardware.errors import UnsafeCommandError, XArmError, require_extra
-from geoservo.hardware.interfaces import JointState
+from geoservo.hardware.interfaces import Device, JointState
 from geoservo.hardware.safety import SafetyConfig, check_finite
 
 FloatArray = NDArray[np.float64]
@@ -229,7 +229,7 @@ def twist_to_sdk_speeds(xi: ArrayLike) -> list[float]:
     return [float(c) for c in np.concatenate([x[:3] * 1000.0, x[3:]])]
 
 
-class XArmBackend:
+class XArmBackend(Device):
     """An :class:`~geoservo.hardware.interfaces.Arm` on a UFactory xArm (velocity drive).
 
     Args:
@@ -473,10 +473,6 @@ class XArmBackend:
         if stop_error is not None:
             raise stop_error
         logger.info("xArm %s disconnected", self.config.ip)
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
 
     def __exit__(
         self,

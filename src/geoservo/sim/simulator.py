@@ -14,15 +14,13 @@ every physics step: ``qd_des = J_b^+ xi_cmd``, ``tau = bias(q, qd) + M(q) k_v
 from __future__ import annotations
 
 import logging
-from types import TracebackType
-from typing import Self
 
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo.camera_model import CameraIntrinsics
-from geoservo.hardware.interfaces import DepthFrame, JointState
+from geoservo.hardware.interfaces import DepthFrame, Device, JointState
 from geoservo.lie import SE3
 from geoservo.robot.model import damped_inverse
 from geoservo.sim.scene import (
@@ -199,7 +197,7 @@ class Simulator:
             self._renderer = None
 
 
-class SimArm:
+class SimArm(Device):
     """The simulated xArm6 as an :class:`~geoservo.hardware.Arm` (torque and velocity drive)."""
 
     drives = frozenset({"torque", "velocity"})
@@ -215,18 +213,6 @@ class SimArm:
         self.stop()
         self.connected = False
 
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.disconnect()
-
     def read_joint_state(self) -> JointState:
         return self.sim.joint_state()
 
@@ -240,7 +226,7 @@ class SimArm:
         self.sim.set_body_velocity(np.zeros(6))
 
 
-class SimCamera:
+class SimCamera(Device):
     """The simulated eye-in-hand depth camera as a :class:`~geoservo.hardware.DepthCamera`."""
 
     def __init__(self, sim: Simulator) -> None:
@@ -256,18 +242,6 @@ class SimCamera:
 
     def disconnect(self) -> None:
         self.sim.close()
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.disconnect()
 
     def read_depth(self) -> DepthFrame:
         self._index += 1
