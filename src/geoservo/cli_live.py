@@ -1,0 +1,263 @@
+"""The ``geoservo teach`` and ``geoservo servo`` sub-commands (front end of :mod:`geoservo.live`).
+
+``register(subparsers)`` adds both to the ``geoservo`` parser. Each command
+function takes the parsed arguments and returns the exit code:
+
+- ``teach``: 0 written, 2 bad input (one line ``geoservo: error: ...`` on stderr),
+  1 a hardware failure.
+- ``servo``: 0 converged, 1 not converged (or stopped by a hardware / safety
+  failure, reported in one line), 2 bad input, 130 interrupted (Ctrl-C; the arm
+  is stopped and disconnected and the partial results are written).
+
+The status line (one per camera frame) goes to stderr; the result table and the
+list of files written go to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoservo.hardware.errors import HardwareError, MissingExtraError
+from geoservo.scenario import MODES, ScenarioError
+
+_CAMERA_HELP = (
+    "depth camera: sim, realsense, or replay:PATH where PATH is an npz file (a target / "
+    "reference frame or a recording), a directory (its *.npz in name order), or a "
+    "comma-separated list of them, e.g. replay:initial_pose_1.npz,initial_pose_2.npz"
+)
+
+
+def _camera_type(text: str) -> Any:
+    from geoservo.live import parse_camera_spec
+
+    try:
+        return parse_camera_spec(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _error(message: str) -> int:
+    sys.stderr.write(f"geoservo: error: {message}\n")
+    return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _hooks(kwargs: dict[str, Any]) -> Any:
+    from geoservo.live import Hooks
+
+    hooks = kwargs.get("hooks")
+    return hooks if hooks is not None else Hooks()
+
+
+def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
+    """Run ``geoservo teach``; ``kwargs`` may carry ``hooks=`` (:class:`geoservo.live.Hooks`)."""
+    from geoservo.live import TeachOptions, teach_live
+
+    opts = TeachOptions(
+        out=Path(args.out),
+        arm=args.arm,
+        camera=args.camera,
+        ip=args.ip,
+        q=None if args.q is None else tuple(args.q),
+        scenario=args.scenario,
+        hand_eye=None if args.hand_eye is None else tuple(args.hand_eye),
+        warmup=args.warmup,
+    )
+    try:
+        result = teach_live(opts, _hooks(kwargs))
+    except (ScenarioError, MissingExtraError) as exc:
+        return _error(_one_line(exc))
+    except HardwareError as exc:
+        sys.stderr.write(f"geoservo: error: {_one_line(exc)}\n")
+        return 1
+    p = result.pose.translation
+    valid = float(np.mean(result.depth_m > 0))
+    sys.stdout.write(
+        f"taught {result.path}: q = {np.round(result.q, 6).tolist()} rad, "
+        f"flange at ({1e3 * p[0]:.1f}, {1e3 * p[1]:.1f}, {1e3 * p[2]:.1f}) mm, "
+        f"{result.intrinsics.width}x{result.intrinsics.height} depth, {100 * valid:.0f}% valid\n"
+    )
+    return 0
+
+
+def _status_printer(quiet: bool) -> Any:
+    if quiet:
+        return None
+
+    def status(k: int, run: Any) -> None:
+        rows = run.rows
+        sys.stderr.write(
+            f"step {k:5d}  d {float(rows['geodesic'][-1]):8.4f}  "
+            f"pos {1e3 * float(rows['position_error'][-1]):8.3f} mm  "
+            f"rot {float(np.degrees(rows['rotation_error'][-1])):8.4f} deg  "
+            f"loop {float(rows['loop_ms'][-1]):6.2f} ms\n"
+        )
+
+    return status
+
+
+def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
+    """Run ``geoservo servo``; ``kwargs`` may carry ``hooks=`` (:class:`geoservo.live.Hooks`)."""
+    from geoservo.live import ServoOptions, servo_live
+    from geoservo.results import format_table
+
+    opts = ServoOptions(
+        target=Path(args.target),
+        arm=args.arm,
+        camera=args.camera,
+        mode=args.mode,
+        drive=args.drive,
+        start=None if args.start is None else tuple(args.start),
+        ip=args.ip,
+        record=args.record,
+        out=Path(args.out),
+        max_time=args.max_time,
+        dry_run=args.dry_run,
+        scenario=args.scenario,
+        figures=not args.no_figures,
+        name=args.name,
+    )
+    try:
+        outcome = servo_live(opts, _hooks(kwargs), on_status=_status_printer(args.quiet))
+    except (ScenarioError, MissingExtraError) as exc:
+        return _error(_one_line(exc))
+    except HardwareError as exc:
+        sys.stderr.write(f"geoservo: error: {_one_line(exc)}\n")
+        return 1
+    if outcome.content["runs"]:
+        sys.stdout.write(format_table(outcome.content) + "\n")
+    sys.stdout.write(
+        "wrote "
+        + ", ".join(str(p) for p in outcome.written if p.suffix != ".png")
+        + (f", {outcome.out / 'figures'}/" if any(p.suffix == ".png" for p in outcome.written) else "")
+        + (f"; recording in {opts.record}/" if outcome.recording else "")
+        + "\n"
+    )
+    if outcome.interrupted:
+        sys.stderr.write("geoservo: interrupted; the arm was stopped and disconnected\n")
+        return 130
+    if outcome.error is not None:
+        sys.stderr.write(
+            f"geoservo: error: {type(outcome.error).__name__}: {_one_line(outcome.error)} "
+            "(the arm was stopped)\n"
+        )
+        return 1
+    return 0 if outcome.converged else 1
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``teach`` and ``servo`` sub-commands to ``subparsers`` (``add_subparsers()``)."""
+    t = subparsers.add_parser(
+        "teach",
+        help="record a target: joint angles, flange pose, one depth frame -> target.npz",
+        description=(
+            "Connect the arm and the camera, read the joint angles, the flange pose (controller "
+            "model forward kinematics) and one depth frame, and write them atomically as a "
+            "target npz: pose (4,4), q_vals (6,1), depth_image (HxW uint16 mm, 0 = invalid), "
+            "depth_m (float32 m), fx fy cx cy width height min_range max_range depth_scale, "
+            "T_flange_cam (4,4), timestamp."
+        ),
+    )
+    t.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
+    t.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    t.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
+    t.add_argument("--out", type=Path, required=True, help="target file to write (npz)")
+    t.add_argument(
+        "--q",
+        type=float,
+        nargs=6,
+        metavar="Q",
+        default=None,
+        help="--arm sim: joint angles to teach at, rad (default: the scenario's target q)",
+    )
+    t.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario TOML for the simulated world and controller model (default: paper)",
+    )
+    t.add_argument(
+        "--hand-eye",
+        type=float,
+        nargs=6,
+        metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+        default=None,
+        help="T_flange_cam as x y z (m) roll pitch yaw (rad); default: the scenario's camera mount",
+    )
+    t.add_argument("--warmup", type=int, default=0, help="depth frames to discard first (default 0)")
+    t.set_defaults(func=cmd_teach)
+
+    s = subparsers.add_parser(
+        "servo",
+        help="servo to a taught target (Algorithm 1) on the simulator or the xArm",
+        description=(
+            "Run Algorithm 1 (the loop of `geoservo run`) to the target file's pose, with the "
+            "arm behind the safety layer (speed limits, workspace box, NaN stop, watchdogs). "
+            "Simulated arm: starts at --start, else at a replay's first recorded joint "
+            "angles, else at the scenario's first initial pose (paper: pose1); torque drive by "
+            "default (the scenario's), SimPacer. xArm: velocity drive, real-time pacing, starts "
+            "where it is. A replay camera loops. Writes OUT/summary.json, OUT/trajectories.npz "
+            "and OUT/figures/. Exit 0 converged, 1 not converged or stopped by a failure, "
+            "2 bad input, 130 interrupted."
+        ),
+    )
+    s.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
+    s.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
+    s.add_argument("--target", type=Path, required=True, help="target npz (from teach, or a reference file)")
+    s.add_argument(
+        "--mode",
+        choices=MODES,
+        default="pose",
+        help="controller mode; only pose is available (hybrid/image need the image term)",
+    )
+    s.add_argument(
+        "--drive",
+        choices=("torque", "velocity"),
+        default=None,
+        help="sim: default the scenario's (torque); xArm: velocity only",
+    )
+    s.add_argument(
+        "--start",
+        type=float,
+        nargs=6,
+        metavar="Q",
+        default=None,
+        help="--arm sim: initial joint angles, rad",
+    )
+    s.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    s.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="save the depth frames seen (with q and flange pose) to DIR/recording_*.npz; "
+        "replay them with --camera replay:DIR",
+    )
+    s.add_argument("--out", type=Path, default=Path("runs/servo"), help="output folder")
+    s.add_argument("--max-time", type=float, default=None, metavar="S", help="stop after S seconds")
+    s.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="connect and read the arm, but only log the motion commands (stop is still sent)",
+    )
+    s.add_argument(
+        "--scenario",
+        type=Path,
+        default=None,
+        help="scenario TOML: gains, rates, tolerances, simulated world (default: paper)",
+    )
+    s.add_argument("--name", default="servo", help="run name in the outputs (default servo)")
+    s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument("-q", "--quiet", action="store_true", help="no per-frame status line")
+    s.set_defaults(func=cmd_servo)
+
+
+__all__ = ["cmd_servo", "cmd_teach", "register"]
