@@ -336,3 +336,24 @@ def test_bad_option_combinations(taught: Path, tmp_path: Path, capsys: Any) -> N
     assert "velocity" in one_line_error(capsys)
     assert cli(*base, "--start", "9", "0", "0", "0", "0", "0") == 2
     assert "--start" in one_line_error(capsys)
+
+
+def test_teach_realsense_discards_warmup_frames(tmp_path: Path) -> None:
+    from .hardware.fakes import FakeFrame, make_fake_rs
+
+    frames = [FakeFrame(np.full((480, 640), 400 + k, dtype=np.uint16), 33.3 * k, k) for k in range(40)]
+    frames[-1].data[:10] = 0  # the kept frame: 10 rows without a reading
+    rs, state = make_fake_rs(frames[-31:])
+    made, base = xarm_hooks()
+    hooks = Hooks(api_factory=base.api_factory, xarm_sleep=base.xarm_sleep, rs_module=rs)
+    out = tmp_path / "t.npz"
+    assert (
+        cli("teach", "--arm", "xarm", "--ip", "10.0.0.2", "--camera", "realsense", "--out", out, hooks=hooks)
+        == 0
+    )
+    assert state.started == state.stopped == 1 and not state.frames  # 30 discarded, 1 kept
+    assert not made[0].connected
+    with np.load(out) as d:
+        assert float(d["fx"]) == pytest.approx(383.2) and float(d["cy"]) == pytest.approx(238.4)
+        assert d["depth_image"][0, 0] == 0 and d["depth_image"][200, 300] == 439
+        assert d["depth_m"][200, 300] == pytest.approx(0.439)

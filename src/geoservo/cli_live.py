@@ -192,7 +192,13 @@ def register(subparsers: Any) -> None:
         default=None,
         help="T_flange_cam as x y z (m) roll pitch yaw (rad); default: the scenario's camera mount",
     )
-    t.add_argument("--warmup", type=int, default=0, help="depth frames to discard first (default 0)")
+    t.add_argument(
+        "--warmup",
+        type=int,
+        default=None,
+        metavar="N",
+        help="depth frames to discard before the one kept (default: 30 for realsense, else 0)",
+    )
     t.set_defaults(func=cmd_teach)
 
     s = subparsers.add_parser(

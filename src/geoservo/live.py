@@ -80,6 +80,8 @@ CameraKind = Literal["sim", "realsense", "replay"]
 
 #: Metres per unit of the ``depth_image`` a target file stores (millimetres).
 TARGET_DEPTH_SCALE = 0.001
+#: Frames ``teach`` discards from a RealSense before keeping one (about 1 s at 30 fps).
+REALSENSE_WARMUP = 30
 #: Depth frames per file of a recording written by ``servo --record``.
 RECORD_CHUNK = 64
 
@@ -517,7 +519,9 @@ class TeachOptions:
             (default: the paper's).
         hand_eye: ``(x, y, z m, roll, pitch, yaw rad)`` of ``T_flange_cam``
             (default: the scenario's camera mount).
-        warmup: depth frames to read and discard before the one kept.
+        warmup: depth frames to read and discard before the one kept; ``None``:
+            :data:`REALSENSE_WARMUP` for a RealSense (its auto-exposure and
+            temporal filter settle), 0 otherwise.
     """
 
     out: Path
@@ -527,7 +531,7 @@ class TeachOptions:
     q: tuple[float, ...] | None = None
     scenario: Path | None = None
     hand_eye: tuple[float, ...] | None = None
-    warmup: int = 0
+    warmup: int | None = None
 
 
 @dataclass(frozen=True)
@@ -558,8 +562,11 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
     scenario = load_scenario(opts.scenario)
     model = ArmModel.build(scenario.model)
     T_flange_cam = _hand_eye(opts.hand_eye, scenario.camera.T_flange_cam)
-    if opts.warmup < 0:
-        raise LiveInputError(f"--warmup must be >= 0, got {opts.warmup}")
+    warmup = opts.warmup
+    if warmup is None:
+        warmup = REALSENSE_WARMUP if opts.camera.kind == "realsense" else 0
+    if warmup < 0:
+        raise LiveInputError(f"--warmup must be >= 0, got {warmup}")
     sim = None
     arm: Arm
     try:
@@ -578,7 +585,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
             arm = make_arm(opts.arm, opts.ip, hooks.api_factory, sleep=hooks.xarm_sleep)
         camera = make_camera(opts.camera, sim=sim, loop=False, rs_module=hooks.rs_module)
         with camera, arm:
-            for _ in range(opts.warmup):
+            for _ in range(warmup):
                 camera.read_depth()
             js = arm.read_joint_state()
             frame = camera.read_depth()
@@ -907,6 +914,7 @@ def _write_outputs(
 
 
 __all__ = [
+    "REALSENSE_WARMUP",
     "RECORD_CHUNK",
     "TARGET_DEPTH_SCALE",
     "CameraSpec",
