@@ -89,9 +89,7 @@ def _cli_error(tmp_path: Path, text: str, capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_cli_unknown_key(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert "unknown key 'gain'" in _cli_error(
-        tmp_path, MINIMAL + "[controller]\ngain = 1\n", capsys
-    )
+    assert "unknown key 'gain'" in _cli_error(tmp_path, MINIMAL + "[controller]\ngain = 1\n", capsys)
 
 
 def test_cli_joints_beyond_limits(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -109,3 +107,10 @@ def test_cli_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     code = main(["run", "--scenario", str(tmp_path / "nope.toml"), "--out", str(tmp_path)])
     assert code == 2
     assert "scenario file not found" in capsys.readouterr().err
+
+
+def test_cli_has_the_hardware_commands(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["servo", "--arm", "sim", "--camera", "sim", "--target", str(tmp_path / "none.npz")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none.npz" in err[0]

@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repeats")
     b.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     b.set_defaults(func=_cmd_bench)
+    from geoservo.cli_live import register
+
+    register(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
     return p
 
 
