@@ -281,10 +281,26 @@ def one_line_error(capsys: Any) -> str:
     return err[0]
 
 
-def test_mode_hybrid_is_not_available(taught: Path, tmp_path: Path, capsys: Any) -> None:
-    assert cli("servo", "--target", taught, "--mode", "hybrid", "--out", tmp_path, "-q") == 2
-    assert "image term" in one_line_error(capsys)
-    assert not (tmp_path / "summary.json").exists()
+def test_servo_carries_the_image_modes(taught: Path, tmp_path: Path) -> None:
+    """hybrid through the same live loop: the image-term arrays are recorded."""
+    code = cli(
+        "servo",
+        "--target",
+        taught,
+        "--mode",
+        "hybrid",
+        "--max-time",
+        "0.5",
+        "--out",
+        tmp_path,
+        "--no-figures",
+        "-q",
+    )
+    assert code in (0, 1)
+    traj = np.load(tmp_path / "trajectories.npz")
+    for key in ("u_DC", "ot_ms", "ot_iterations", "ot_marginal_error", "image_error"):
+        assert f"servo_{key}" in traj.files
+    assert traj["servo_ot_ms"].max() > 0
 
 
 def test_missing_xarm_extra(taught: Path, tmp_path: Path, capsys: Any, monkeypatch: Any) -> None:

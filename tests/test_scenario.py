@@ -38,7 +38,7 @@ def test_minimal_scenario_gets_defaults(tmp_path: Path) -> None:
     [
         ("[controller]\nspeed = 3\n", "controller: unknown key 'speed'"),
         ("[camera]\nfov = 60\n", "camera: unknown key 'fov'"),
-        ("[controller]\nmode = 'hybrid'\n", "controller.mode"),
+        ("[controller]\not_update = 'sometimes'\n", "controller.ot_update"),
         ("[controller]\nmode = 'fast'\n", "controller.mode"),
         ("[controller]\ndrive = 'position'\n", "controller.drive"),
         ("[controller]\nKp = [1, 2]\n", "controller.Kp"),

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,6 +24,9 @@ from geoservo.scenario import Scenario, ScenarioError
 from geoservo.servo import LoopSettings, RunLog, run_servo
 from geoservo.sim.scene import feature_in_view
 from geoservo.sim.simulator import SimArm, SimCamera, SimPacer, Simulator
+
+if TYPE_CHECKING:
+    from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -73,7 +77,30 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
         dt=1.0 / c.servo_rate,
         effort_limits=model.effort_limits,
         limits=c.limits,
+        pose_term=c.mode != "image",
     )
+
+
+def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) -> ImageTerm | None:
+    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``."""
+    c = scenario.controller
+    if c.mode == "pose":
+        return None
+    from geoservo.image_term import ImageServoSettings, ImageTerm
+    from geoservo.scenario import image_settings
+    from geoservo.transport.image_error import prepare_target
+
+    image = image_settings(scenario.transport)
+    target = prepare_target(target_depth, scenario.camera.intrinsics, image)
+    settings = ImageServoSettings(
+        mode=c.mode,
+        ot_update=c.ot_update,
+        horizon=c.horizon,
+        trust_translation=c.trust_translation,
+        trust_rotation=float(np.radians(c.trust_rotation_deg)),
+        image=image,
+    )
+    return ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
 
 
 def validate(scenario: Scenario, model: ArmModel) -> None:
@@ -108,6 +135,21 @@ def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
     return Teaching(T_target, T_feature, depth)
 
 
+def sensor_noise(scenario: Scenario) -> Callable[[FloatArray], FloatArray] | None:
+    """RealSense-like depth noise for the simulated camera, or None (the default)."""
+    sigma, dropout = scenario.noise
+    if sigma == 0 and dropout == 0:
+        return None
+    from geoservo.transport.measure import add_sensor_noise
+
+    rng = np.random.default_rng(scenario.seed)
+
+    def noise(depth: FloatArray) -> FloatArray:
+        return add_sensor_noise(depth, rng, sigma_at_1m=sigma, dropout=dropout)
+
+    return noise
+
+
 def run_experiment(
     scenario: Scenario,
     on_frame: Callable[[str, int, RunLog], None] | None = None,
@@ -122,6 +164,7 @@ def run_experiment(
         sim.set_feature_pose(T_feature_now)
         law = build_law(scenario, model)
         settings = loop_settings(scenario)
+        noise = sensor_noise(scenario)
         runs = []
         for pose in scenario.initial:
             sim.reset(np.asarray(pose.q))
@@ -130,7 +173,8 @@ def run_experiment(
             )
             if frac == 0.0:
                 log.warning("%s: no corner of the plate is in view at the initial pose", pose.name)
-            arm, camera, pacer = SimArm(sim), SimCamera(sim), SimPacer(sim)
+            arm, camera, pacer = SimArm(sim), SimCamera(sim, noise=noise), SimPacer(sim)
+            image_term = build_image_term(scenario, teaching.depth, teaching.T_base_flange)
             with arm:
                 cb = None
                 if on_frame is not None:
@@ -149,6 +193,7 @@ def run_experiment(
                         law,
                         settings,
                         on_frame=cb,
+                        image_term=image_term,
                     )
                 )
         return ExperimentResult(scenario, teaching, runs)

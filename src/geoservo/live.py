@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
-from geoservo.experiment import build_law, loop_settings
+from geoservo.experiment import build_image_term, build_law, loop_settings
 from geoservo.hardware.errors import RecordingError
 from geoservo.hardware.guarded import GuardedArm
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
@@ -69,7 +69,7 @@ from geoservo.hardware.safety import SafetyConfig
 from geoservo.lie import SE3
 from geoservo.results import summary, write_summary, write_trajectories
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
-from geoservo.scenario import AVAILABLE_MODES, MODES, Scenario, ScenarioError, load_scenario
+from geoservo.scenario import MODES, Scenario, ScenarioError, load_scenario
 from geoservo.servo import Pacer, RealTimePacer, RunLog, run_servo
 
 log = logging.getLogger(__name__)
@@ -617,7 +617,7 @@ class ServoOptions:
         target: the target file (see the module docstring).
         arm: ``"sim"`` or ``"xarm"``.
         camera: the depth camera.
-        mode: controller mode; only ``"pose"`` is available.
+        mode: controller mode: pose, hybrid or image.
         drive: ``"torque"`` or ``"velocity"``; default the scenario's for the
             simulator (torque in the paper's), velocity for the xArm (its only drive).
         start: initial joint angles of the simulated arm, rad (see the module docstring).
@@ -675,14 +675,9 @@ class ServoOutcome:
 
 
 def check_mode(mode: str) -> None:
-    """Raise :class:`LiveInputError` unless ``mode`` is an available controller mode."""
+    """Raise :class:`LiveInputError` unless ``mode`` is a controller mode."""
     if mode not in MODES:
         raise LiveInputError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
-    if mode not in AVAILABLE_MODES:
-        raise LiveInputError(
-            f"--mode {mode} needs the optimal-transport image term, which is not available "
-            "yet; use --mode pose"
-        )
 
 
 def _servo_scenario(opts: ServoOptions) -> Scenario:
@@ -699,6 +694,8 @@ def _servo_scenario(opts: ServoOptions) -> Scenario:
         raise LiveInputError(f"--drive must be torque or velocity, got {drive!r}")
     if drive != scenario.controller.drive:
         scenario = replace(scenario, controller=replace(scenario.controller, drive=drive))
+    if opts.mode != scenario.controller.mode:
+        scenario = replace(scenario, controller=replace(scenario.controller, mode=opts.mode))
     if opts.max_time is not None:
         if not (np.isfinite(opts.max_time) and opts.max_time > 0):
             raise LiveInputError(f"--max-time must be a positive number of seconds, got {opts.max_time}")
@@ -827,7 +824,16 @@ def servo_live(
         try:
             with gcam, guard:
                 run = run_servo(
-                    opts.name, guard, gcam, pacer, model, target, law, settings, on_frame=on_frame
+                    opts.name,
+                    guard,
+                    gcam,
+                    pacer,
+                    model,
+                    target,
+                    law,
+                    settings,
+                    on_frame=on_frame,
+                    image_term=build_image_term(scenario, target_file.depth_m, target),
                 )
         except KeyboardInterrupt:
             interrupted = True

@@ -41,7 +41,7 @@ from geoservo.robot.model import ArmParameters
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
 
 MODES = ("pose", "hybrid", "image")
-AVAILABLE_MODES = ("pose",)
+OT_UPDATES = ("every_frame", "init")
 
 
 class ScenarioError(ValueError):
@@ -68,6 +68,10 @@ class ControllerSettings:
     servo_rate_hz: float | None = None
     camera_rate_hz: float = 30.0
     limits: SpeedLimits = field(default_factory=SpeedLimits)
+    ot_update: str = "every_frame"
+    horizon: float = 0.5
+    trust_translation: float = 0.08
+    trust_rotation_deg: float = 8.0
 
     @property
     def servo_rate(self) -> float:
@@ -105,6 +109,8 @@ class Scenario:
     camera: CameraMount = field(default_factory=CameraMount)
     plant: PlantSettings = field(default_factory=PlantSettings)
     model: ArmParameters = field(default_factory=ArmParameters)
+    transport: dict[str, Any] = field(default_factory=dict)
+    noise: tuple[float, float] = (0.0, 0.0)
     source: str = "<memory>"
 
     def with_initial(self, names: list[str]) -> Scenario:
@@ -192,17 +198,28 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
     w = "controller."
     _check_keys(
         t,
-        {"mode", "drive", "Kp", "KR", "Kd", "servo_rate_hz", "camera_rate_hz", "limits"},
+        {
+            "mode",
+            "drive",
+            "Kp",
+            "KR",
+            "Kd",
+            "servo_rate_hz",
+            "camera_rate_hz",
+            "limits",
+            "ot_update",
+            "horizon",
+            "trust_translation",
+            "trust_rotation_deg",
+        },
         "controller",
     )
     mode = t.get("mode", "pose")
     if mode not in MODES:
         raise ScenarioError(f"controller.mode: must be one of {MODES}, got {mode!r}")
-    if mode not in AVAILABLE_MODES:
-        raise ScenarioError(
-            f"controller.mode: {mode!r} needs the optimal-transport image term, which this "
-            f'version does not have yet; use mode = "pose"'
-        )
+    ot_update = t.get("ot_update", "every_frame")
+    if ot_update not in OT_UPDATES:
+        raise ScenarioError(f"controller.ot_update: must be one of {OT_UPDATES}, got {ot_update!r}")
     drive = t.get("drive", "torque")
     if drive not in ("torque", "velocity"):
         raise ScenarioError(f"controller.drive: must be 'torque' or 'velocity', got {drive!r}")
@@ -232,6 +249,10 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
         servo_rate_hz=None if servo is None else _number(servo, w + "servo_rate_hz"),
         camera_rate_hz=_number(t.get("camera_rate_hz", 30.0), w + "camera_rate_hz"),
         limits=limits,
+        ot_update=ot_update,
+        horizon=_number(t.get("horizon", 0.5), w + "horizon"),
+        trust_translation=_number(t.get("trust_translation", 0.08), w + "trust_translation"),
+        trust_rotation_deg=_number(t.get("trust_rotation_deg", 8.0), w + "trust_rotation_deg"),
     )
 
 
@@ -249,9 +270,7 @@ def _run(t: Mapping[str, Any]) -> RunSettings:
         max_time=_number(t.get("max_time", d.max_time), "run.max_time"),
         tol_geodesic=_number(t.get("tol_geodesic", d.tol_geodesic), "run.tol_geodesic"),
         tol_position=_number(t.get("tol_position", d.tol_position), "run.tol_position"),
-        tol_rotation_deg=_number(
-            t.get("tol_rotation_deg", d.tol_rotation_deg), "run.tol_rotation_deg"
-        ),
+        tol_rotation_deg=_number(t.get("tol_rotation_deg", d.tol_rotation_deg), "run.tol_rotation_deg"),
         snapshot_steps=tuple(sorted(set(snaps))),
     )
 
@@ -279,7 +298,7 @@ def _scene(t: Mapping[str, Any]) -> SceneSettings:
 
 def _camera(t: Mapping[str, Any]) -> CameraMount:
     numeric = ["fx", "fy", "cx", "cy", "min_range", "max_range"]
-    _check_keys(t, {*numeric, "width", "height", "hand_eye"}, "camera")
+    _check_keys(t, {*numeric, "width", "height", "hand_eye", "noise_sigma_at_1m", "dropout"}, "camera")
     d = CameraIntrinsics()
     kwargs: dict[str, Any] = {}
     for k in ("width", "height"):
@@ -300,9 +319,7 @@ def _camera(t: Mapping[str, Any]) -> CameraMount:
         raise ScenarioError(str(exc)) from exc
     mount = CameraMount(intrinsics=intr)
     if "hand_eye" in t:
-        mount = CameraMount(
-            intrinsics=intr, T_flange_cam=_transform(t["hand_eye"], "camera.hand_eye")
-        )
+        mount = CameraMount(intrinsics=intr, T_flange_cam=_transform(t["hand_eye"], "camera.hand_eye"))
     return mount
 
 
@@ -337,6 +354,42 @@ def _model(t: Mapping[str, Any]) -> ArmParameters:
         return ArmParameters(**kwargs)
     except ValueError as exc:
         raise ScenarioError(f"model.{exc}") from exc
+
+
+def _noise(t: Mapping[str, Any]) -> tuple[float, float]:
+    sigma = t.get("noise_sigma_at_1m", 0.0)
+    dropout = t.get("dropout", 0.0)
+    for name, v in (("noise_sigma_at_1m", sigma), ("dropout", dropout)):
+        if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 1:
+            raise ScenarioError(f"camera.{name}: expected a number in [0, 1), got {v!r}")
+    return float(sigma), float(dropout)
+
+
+def image_settings(transport: Mapping[str, Any]) -> Any:
+    """``ImageTermSettings`` from a ``[transport]`` table (measure keys and solver keys)."""
+    from dataclasses import fields
+
+    from geoservo.transport.image_error import ImageTermSettings
+    from geoservo.transport.measure import MeasureSettings
+
+    measure_keys = {f.name for f in fields(MeasureSettings)} - {"roi_mask"}
+    solver_keys = {f.name for f in fields(ImageTermSettings)} - {"measure"}
+    _check_keys(transport, measure_keys | solver_keys, "transport")
+    m: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in transport.items() if k in measure_keys
+    }
+    o: dict[str, Any] = {k: v for k, v in transport.items() if k in solver_keys}
+    try:
+        return ImageTermSettings(measure=MeasureSettings(**m), **o)
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"transport: {exc}") from exc
+
+
+def _transport(t: Mapping[str, Any]) -> dict[str, Any]:
+    """``[transport]``: validated now, kept as a table (built by :func:`image_settings`)."""
+    if t:
+        image_settings(t)
+    return dict(t)
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
@@ -379,6 +432,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         camera=_camera(_table(data, "camera", "")),
         plant=_plant(_table(data, "plant", "")),
         model=_model(_table(data, "model", "")),
+        transport=_transport(_table(data, "transport", "")),
+        noise=_noise(_table(data, "camera", "")),
         source=source,
     )
 

@@ -15,7 +15,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,6 +26,9 @@ from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
 from geoservo.lie import SE3
 from geoservo.metrics import PoseDistance, pose_distance
 from geoservo.robot.model import ArmModel, compute_terms, potential_energy
+
+if TYPE_CHECKING:
+    from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -133,8 +136,16 @@ def run_servo(
     law: ServoLaw,
     settings: LoopSettings,
     on_frame: Callable[[int, RunLog], None] | None = None,
+    image_term: ImageTerm | None = None,
 ) -> RunLog:
     """Servo the arm to ``target`` (Algorithm 1); returns the recorded trajectory.
+
+    ``target`` is the taught pose ``g*``: the distances recorded (the paper's
+    ``d``, position and rotation errors) are to it, and without an image
+    term the run stops when they are within tolerance. With an image term
+    (modes hybrid, image), ``u_DC`` is added and the run stops when the
+    motion still to make towards the image-estimated target is within the
+    position and rotation tolerances.
 
     The arm must already be connected. On any exception the arm is stopped
     before the exception propagates.
@@ -158,7 +169,13 @@ def run_servo(
                 last_frame = camera.read_depth()
             js = arm.read_joint_state()
             terms = compute_terms(model, data, js.q, js.qd)
-            cmd, law_state = law.step(terms, target, law_state)
+            info = None
+            u_dc = None
+            if image_term is not None:
+                if on_camera and last_frame is not None:
+                    info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                u_dc = image_term.wrench(terms, law.gains)
+            cmd, law_state = law.step(terms, target, law_state, u_dc)
             if on_camera:
                 loop_ms = 1e3 * (time.perf_counter() - wall0)
                 dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
@@ -181,6 +198,21 @@ def run_servo(
                     sigma_min=terms.sigma_min,
                     loop_ms=loop_ms,
                 )
+                remaining = None
+                if image_term is not None:
+                    assert info is not None
+                    remaining = image_term.remaining(terms.T_base_flange)
+                    run.append(
+                        u_DC=cmd.u_DC,
+                        ot_ms=info.ot_ms,
+                        ot_iterations=float(info.iterations),
+                        ot_marginal_error=info.marginal_error,
+                        ot_cost=info.cost,
+                        image_error=info.image_error,
+                        image_accepted=float(info.accepted),
+                        remaining_position=np.nan if remaining is None else remaining[0],
+                        remaining_rotation=np.nan if remaining is None else remaining[1],
+                    )
                 if frame_index in snapshots and last_frame is not None:
                     run.depth.append(last_frame.depth.astype(np.float32))
                     run.depth_t.append(now - t0)
@@ -189,7 +221,15 @@ def run_servo(
                     on_frame(frame_index, run)
                 frame_index += 1
                 next_frame += frame_period
-                if settings.converged(dist):
+                if image_term is None and settings.converged(dist):
+                    run.converged = True
+                    break
+                if (
+                    remaining is not None
+                    and remaining[0] < settings.tol_position
+                    and np.degrees(remaining[1]) < settings.tol_rotation_deg
+                    and (info is None or not info.ran or info.accepted)
+                ):
                     run.converged = True
                     break
                 if now - t0 >= settings.max_time:

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geoservo.control.gains import Gains
-from geoservo.control.passivity import geometric_error, pose_control
+from geoservo.control.passivity import PoseControl, geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmTerms
@@ -104,6 +104,8 @@ class ServoLaw:
         effort_limits: (6,) joint torque limits (N m), torque drive.
         limits: speed limits, velocity drive.
         singular_sigma: warn when the smallest singular value of ``J_b`` falls below.
+        pose_term: apply the energy shaping towards the taught pose (modes pose,
+            hybrid); False for ``image`` mode: gravity compensation + ``u_DI`` + ``u_DC``.
     """
 
     gains: Gains = field(default_factory=Gains)
@@ -112,6 +114,7 @@ class ServoLaw:
     effort_limits: FloatArray = field(default_factory=lambda: np.full(6, np.inf))
     limits: SpeedLimits = field(default_factory=SpeedLimits)
     singular_sigma: float = 0.02
+    pose_term: bool = True
 
     def __post_init__(self) -> None:
         if self.drive not in DRIVES:
@@ -140,7 +143,19 @@ class ServoLaw:
         return self._velocity(terms, target, state, dc)
 
     def _torque(self, terms: ArmTerms, target: SE3, dc: FloatArray) -> Command:
-        pc = pose_control(terms, target, self.gains, extra_wrench=dc)
+        if self.pose_term:
+            pc = pose_control(terms, target, self.gains, extra_wrench=dc)
+        else:
+            u_di = -self.gains.Kd @ terms.xi
+            u_g = terms.J_b_inv.T @ terms.gravity
+            pc = PoseControl(
+                u=u_g + u_di + dc,
+                u_ES=u_g,
+                u_DI=u_di,
+                tau=terms.gravity + terms.J_b.T @ (u_di + dc),
+                H_d=terms.kinetic_energy,
+                error=np.zeros(6),
+            )
         tau = pc.tau
         fallback = not np.all(np.isfinite(tau))
         if fallback:
@@ -167,8 +182,11 @@ class ServoLaw:
         Mt = terms.Mt
         xi = state.xi_ref
         p = Mt @ xi
-        e = geometric_error(terms.T_base_flange, target, g)
-        u_es = -gyroscopic_matrix(p) @ xi - e
+        if self.pose_term:
+            e = geometric_error(terms.T_base_flange, target, g)
+            u_es = -gyroscopic_matrix(p) @ xi - e
+        else:
+            u_es = np.zeros(6)
         u_di = -g.Kd @ xi
         # semi-implicit: (Mt + dt Kd) xi+ = Mt xi + dt (-p^x xi - e + u_DC)
         rhs = Mt @ xi + self.dt * (u_es + dc)
@@ -180,10 +198,7 @@ class ServoLaw:
         scale = self._speed_scale(xi_new, terms.J_b_inv)
         twist = np.asarray(scale * xi_new, dtype=np.float64)
         kinetic = 0.5 * float(xi @ Mt @ xi)
-        dx = terms.T_base_flange.translation - target.translation
-        potential = 0.5 * float(dx @ g.Kp @ dx) + 0.5 * float(
-            np.trace(g.KR @ (np.eye(3) - target.rotation.T @ terms.T_base_flange.rotation))
-        )
+        potential = shaped_potential(terms.T_base_flange, target, g) if self.pose_term else 0.0
         cmd = Command(
             drive="velocity",
             tau=np.zeros(6),

@@ -14,6 +14,7 @@ every physics step: ``qd_des = J_b^+ xi_cmd``, ``tau = bias(q, qd) + M(q) k_v
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -60,9 +61,7 @@ class Simulator:
         self.velocity_gain = velocity_gain
         self._flange_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FLANGE_BODY)
         self._mocap_id = int(
-            self.model.body_mocapid[
-                mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FEATURE_BODY)
-            ]
+            self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FEATURE_BODY)]
         )
         self._renderer: mujoco.Renderer | None = None
         self._velocity_cmd: FloatArray | None = None
@@ -229,8 +228,9 @@ class SimArm(Device):
 class SimCamera(Device):
     """The simulated eye-in-hand depth camera as a :class:`~geoservo.hardware.DepthCamera`."""
 
-    def __init__(self, sim: Simulator) -> None:
+    def __init__(self, sim: Simulator, noise: Callable[[FloatArray], FloatArray] | None = None) -> None:
         self.sim = sim
+        self.noise = noise
         self._index = 0
 
     @property
@@ -245,7 +245,10 @@ class SimCamera(Device):
 
     def read_depth(self) -> DepthFrame:
         self._index += 1
-        return DepthFrame(self.sim.time, self.sim.render_depth(), self.intrinsics, self._index)
+        depth = self.sim.render_depth()
+        if self.noise is not None:
+            depth = self.noise(depth)
+        return DepthFrame(self.sim.time, depth, self.intrinsics, self._index)
 
 
 class SimPacer:
