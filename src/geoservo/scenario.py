@@ -439,9 +439,16 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:
-    """Read a scenario file; ``None`` loads the paper's (shipped as ``paper.toml``)."""
-    if path is None:
-        text = (resources.files("geoservo") / "scenarios" / "paper.toml").read_text()
+    """Read a scenario file; ``None`` loads the paper's (shipped as ``paper.toml``).
+
+    A bare name of a shipped scenario (``"paper"``, ``"disturbance"``) loads it.
+    """
+    shipped = resources.files("geoservo") / "scenarios"
+    if path is not None and not Path(path).exists() and (shipped / f"{path}.toml").is_file():
+        text = (shipped / f"{path}.toml").read_text()
+        source = f"{path}.toml"
+    elif path is None:
+        text = (shipped / "paper.toml").read_text()
         source = "paper.toml"
     else:
         p = Path(path)
