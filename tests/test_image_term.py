@@ -1,0 +1,138 @@
+"""The image term on rendered frames: update policies, trust region, u_DC, bad frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geoservo.control import Gains, geometric_error
+from geoservo.control.steering import steering_acceleration
+from geoservo.experiment import teach
+from geoservo.image_term import ImageServoSettings, ImageTerm
+from geoservo.lie import SE3, SO3
+from geoservo.robot import ArmModel, compute_terms
+from geoservo.scenario import load_scenario
+from geoservo.sim import Simulator
+from geoservo.transport.image_error import ImageTermSettings, prepare_target
+
+
+@pytest.fixture(scope="module")
+def world() -> dict:
+    scenario = load_scenario()
+    model = ArmModel.build()
+    sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+    taught = teach(sim, scenario, model)
+    sim.set_feature_pose(taught.T_base_feature)
+    image = ImageTermSettings()
+    target = prepare_target(taught.depth, scenario.camera.intrinsics, image)
+    # a frame from slightly off the target: move the feature instead of the arm
+    D = SE3.from_xyz_rpy([0.01, -0.005, 0.0], [0.0, 0.0, 0.02])
+    sim.set_feature_pose(D @ taught.T_base_feature)
+    shifted = sim.render_depth()
+    sim.close()
+    return {
+        "scenario": scenario,
+        "model": model,
+        "taught": taught,
+        "target": target,
+        "image": image,
+        "shifted": shifted,
+        "D": D,
+    }
+
+
+def _term(world: dict, **kw: object) -> ImageTerm:
+    s = ImageServoSettings(image=world["image"], **kw)  # type: ignore[arg-type]
+    taught = world["taught"].T_base_flange if s.mode == "hybrid" else None
+    return ImageTerm(s, world["target"], world["scenario"].camera.T_flange_cam, taught)
+
+
+def test_self_transport_bias_is_small(world: dict) -> None:
+    term = _term(world)
+    B = term.calibrate(world["taught"].depth, world["scenario"].camera.intrinsics)
+    assert np.linalg.norm(B.translation) < 2e-3
+    assert np.degrees(SO3(B.rotation).angle()) < 0.5
+
+
+def test_estimate_points_towards_the_moved_feature(world: dict) -> None:
+    term = _term(world, mode="hybrid")
+    term.calibrate(world["taught"].depth, world["scenario"].camera.intrinsics)
+    g = world["taught"].T_base_flange
+    info = term.on_frame(world["shifted"], world["scenario"].camera.intrinsics, g)
+    assert info.ran and info.converged and info.accepted and info.ot_ms > 0
+    true_target = world["D"] @ g
+    before = np.linalg.norm((g.inverse() @ true_target).translation)
+    assert term.estimate is not None
+    after = np.linalg.norm((term.estimate.inverse() @ true_target).translation)
+    assert after < 0.3 * before  # one solve removes at least 70 % of the error
+
+
+def test_init_solves_once_and_every_frame_each_frame(world: dict) -> None:
+    intr = world["scenario"].camera.intrinsics
+    g = world["taught"].T_base_flange
+    once = _term(world, ot_update="init")
+    assert once.on_frame(world["shifted"], intr, g).ran
+    assert not once.on_frame(world["shifted"], intr, g).ran
+    every = _term(world, ot_update="every_frame")
+    first = every.on_frame(world["shifted"], intr, g)
+    second = every.on_frame(world["shifted"], intr, g)
+    assert first.ran and second.ran
+    assert second.iterations <= first.iterations  # warm-started from the first frame
+
+
+def test_hybrid_rejects_estimates_outside_the_trust_region(world: dict) -> None:
+    term = _term(world, mode="hybrid", trust_translation=1e-4, trust_rotation=1e-4)
+    info = term.on_frame(world["shifted"], world["scenario"].camera.intrinsics, world["taught"].T_base_flange)
+    assert info.ran and not info.accepted and term.estimate is None
+    terms = compute_terms(
+        world["model"], world["model"].create_data(), world["scenario"].target_q, np.zeros(6)
+    )
+    np.testing.assert_array_equal(term.wrench(terms, Gains()), np.zeros(6))
+
+
+def test_image_mode_clips_to_the_trust_region(world: dict) -> None:
+    term = _term(world, mode="image", trust_translation=0.002, trust_rotation=np.radians(0.1))
+    g = world["taught"].T_base_flange
+    assert term.on_frame(world["shifted"], world["scenario"].camera.intrinsics, g).accepted
+    assert term.estimate is not None
+    rel = g.inverse() @ term.estimate
+    assert np.linalg.norm(rel.log()[:3]) <= 0.002 + 1e-9
+
+
+def test_u_dc_is_steering_plus_disturbance_compensation(world: dict) -> None:
+    term = _term(world, mode="hybrid", horizon=0.7)
+    model = world["model"]
+    rng = np.random.default_rng(0)
+    terms = compute_terms(
+        model,
+        model.create_data(),
+        np.asarray(world["scenario"].target_q) + rng.normal(scale=0.02, size=6),
+        rng.normal(scale=0.1, size=6),
+    )
+    est = world["D"] @ world["taught"].T_base_flange
+    term.estimate = est
+    gains = Gains()
+    g = terms.T_base_flange
+    expected = terms.Mt @ steering_acceleration((g.inverse() @ est).log(), terms.xi, 0.7)
+    expected += geometric_error(g, world["taught"].T_base_flange, gains)
+    expected -= geometric_error(g, est, gains)
+    np.testing.assert_allclose(term.wrench(terms, gains), expected, atol=1e-12)
+    img = _term(world, mode="image", horizon=0.7)
+    img.estimate = est
+    np.testing.assert_allclose(
+        img.wrench(terms, gains),
+        terms.Mt @ steering_acceleration((g.inverse() @ est).log(), terms.xi, 0.7),
+        atol=1e-12,
+    )
+
+
+def test_bad_frames_never_give_a_command(world: dict) -> None:
+    intr = world["scenario"].camera.intrinsics
+    g = world["taught"].T_base_flange
+    term = _term(world, mode="image")
+    for bad in (np.zeros(intr.shape), np.full(intr.shape, np.nan)):
+        info = term.on_frame(bad, intr, g)
+        assert info.ran and not info.accepted
+        assert term.estimate is None
+    with pytest.raises(ValueError, match=r"shape|size"):
+        term.on_frame(np.zeros((10, 10)), intr, g)
