@@ -134,6 +134,7 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
             "ratio": (1e3 / 30) / sim_ms,
         }
     )
+    rows.extend(_image_term_rows(sim, scenario, model, target, law, repeats))
     sim.close()
     try:
         from geoservo.transport.bench import run_transport_benchmarks
@@ -142,6 +143,68 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
     else:
         rows.extend(run_transport_benchmarks(repeats=max(3, repeats // 40), quick=quick))
     return rows
+
+
+def _image_term_rows(
+    sim: Any, scenario: Any, model: Any, target: Any, law: Any, repeats: int
+) -> list[dict[str, Any]]:
+    """One full hybrid + every_frame step on a camera frame, and the cold (init) solve."""
+    from dataclasses import replace
+
+    from geoservo.control.servo_law import LawState
+    from geoservo.experiment import build_image_term, teach
+    from geoservo.lie import SE3
+    from geoservo.robot.model import compute_terms
+
+    hybrid = replace(scenario, controller=replace(scenario.controller, mode="hybrid"))
+    taught = teach(sim, hybrid, model)
+    D = SE3.from_xyz_rpy([0.01, -0.005, 0.005], [0.0, 0.01, 0.02])
+    frames = []
+    for k in range(4):
+        sim.set_feature_pose(SE3.exp(D.log() * (k + 1) / 4) @ taught.T_base_feature)
+        frames.append(sim.render_depth())
+    intr = scenario.camera.intrinsics
+    data = model.create_data()
+    term = build_image_term(hybrid, taught.depth, taught.T_base_flange)
+    assert term is not None
+    q = np.asarray(scenario.target_q)
+    k = [0]
+
+    def camera_step() -> None:
+        frame = frames[k[0] % len(frames)]
+        k[0] += 1
+        terms = compute_terms(model, data, q, np.zeros(6))
+        term.on_frame(frame, intr, terms.T_base_flange)
+        law.step(terms, target, LawState(), term.wrench(terms, law.gains))
+
+    n = max(5, repeats // 10)
+    ours = _median_ms(camera_step, n)
+    cold_iters: list[int] = []
+
+    def cold() -> None:
+        fresh = build_image_term(hybrid, taught.depth, taught.T_base_flange)
+        assert fresh is not None
+        info = fresh.on_frame(frames[-1], intr, taught.T_base_flange)
+        cold_iters.append(info.iterations)
+
+    cold_ms = _median_ms(cold, max(3, n // 3), warmup=1)
+    return [
+        {
+            "name": "hybrid control step on a camera frame (every_frame, warm)",
+            "median_ms": ours,
+            "peer": "the paper's loop (300 ms, quoted)",
+            "peer_median_ms": 300.0,
+            "ratio": 300.0 / ours,
+        },
+        {
+            "name": "initial OT solve (mode init: cold, incl. calibration)",
+            "median_ms": cold_ms,
+            "peer": "the paper's loop (300 ms, quoted)",
+            "peer_median_ms": 300.0,
+            "ratio": 300.0 / cold_ms,
+            "iterations": int(np.median(cold_iters)) if cold_iters else 0,
+        },
+    ]
 
 
 def format_bench(rows: list[dict[str, Any]]) -> str:
