@@ -32,7 +32,7 @@ def test_recovers_random_rigid_motions_exactly(seed: int, n: int) -> None:
 def test_noise_gives_a_close_estimate() -> None:
     rng = np.random.default_rng(1)
     F = _random_motion(rng, angle=0.5)
-    X = rng.uniform(-0.2, 0.2, size=(2000, 3)) + [0, 0, 0.5]
+    X = rng.uniform(-0.2, 0.2, size=(2000, 3)) + np.array([0.0, 0.0, 0.5])
     Y = F.apply(X) + rng.normal(scale=1e-3, size=X.shape)
     est = weighted_procrustes(X, Y, np.ones(len(X)))
     err = est.inverse() @ F
