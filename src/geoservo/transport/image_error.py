@@ -164,6 +164,10 @@ class ImageError:
             the target's is 1).
         solve_ms: wall time of the whole estimate (measure, OT, map, Procrustes), ms.
         kind: the measure kind used.
+        source_cells: (n, 2) (row, col) working-grid cells of the current measure's points.
+        image_cells: (n, 2) fractional (row, col) of their barycentric images ``T(x_i)``
+            (cloud: projected through the working-grid intrinsics).
+        map_weights: (n,) the plan's row masses ``(P 1)_i`` (the fit's weights).
     """
 
     F: SE3
@@ -176,6 +180,9 @@ class ImageError:
     target_mass: float
     solve_ms: float
     kind: str = "grid"
+    source_cells: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    image_cells: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    map_weights: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
 
 
 def _nearest_fill(depth: FloatArray, valid: NDArray[np.bool_]) -> FloatArray:
@@ -416,7 +423,8 @@ def estimate_image_error(
             X = _back_project(tgt.intrinsics, r_i.astype(float), c_i.astype(float), cur.depth[r_i, c_i])
             tr, tc = T_row[r_i, c_i], T_col[r_i, c_i]
             Y = _back_project(tgt.intrinsics, tr, tc, target_depth_at(target, tr, tc))
-            F = _fit(X, Y, P1[r_i, c_i], tr, tc, target, s)
+            w_map = P1[r_i, c_i]
+            F = _fit(X, Y, w_map, tr, tc, target, s)
             potentials = (np.asarray(res.f), np.asarray(res.g))
             src_mass, tgt_mass = float(A.sum()), float(B.sum())
         else:
@@ -441,6 +449,7 @@ def estimate_image_error(
             with np.errstate(invalid="ignore", divide="ignore"):
                 tc = T[:, 0] / T[:, 2] * ci.fx + ci.cx
                 tr = T[:, 1] / T[:, 2] * ci.fy + ci.cy
+            w_map = m
             F = _fit(cur.points, T, m, tr, tc, target, s)
             f_img = np.full(cur.mass.shape, float(np.median(cres.f)))
             f_img[cur.cells[:, 0], cur.cells[:, 1]] = cres.f
@@ -455,6 +464,8 @@ def estimate_image_error(
         potentials = (np.zeros(shape), np.zeros(shape if s.kind == "grid" else len(tgt.weights)))
         cost, iters, merr, conv = float("nan"), s.max_iter, float("inf"), False
         src_mass, tgt_mass = float(cur.mass.sum() * k), float(tgt.mass.sum() * k)
+        tr = tc = np.full(len(cur.cells), np.nan)
+        w_map = np.zeros(len(cur.cells))
     if F is None:
         log.warning("image term: no finite transport map; F = identity, converged=False")
         F = SE3.identity()
@@ -470,6 +481,9 @@ def estimate_image_error(
         target_mass=tgt_mass,
         solve_ms=1e3 * (time.perf_counter() - t0),
         kind=s.kind,
+        source_cells=cur.cells.astype(np.float64),
+        image_cells=np.stack([tr, tc], axis=1),
+        map_weights=np.asarray(w_map, dtype=np.float64),
     )
 
 
