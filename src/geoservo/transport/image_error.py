@@ -24,7 +24,12 @@ map T*"):
 
    For ``cloud`` the pairs are the 3-D points and their barycentric images. For ``grid``
    each source cell is back-projected with its own depth and its barycentric image (a
-   fractional cell) with the TARGET depth there (bilinear over the target's valid cells).
+   fractional cell) with the TARGET depth there (bilinear over the target's valid cells);
+5. the edge fit (:func:`edge_fit`, default ``fit="edges"``): Gauss-Newton from the
+   Procrustes ``F`` on the residual components the transport map does determine, the
+   normal displacement at the target's edges and the depth. The map of a squared-distance
+   plan is curl-free, so the point fit alone sees only ~15 % of a turn about the optical
+   axis of the square plate; the edge fit sees ~90-95 %.
 
 ``F`` maps CURRENT camera-frame points to TARGET camera-frame points: if the camera sits at
 ``T_base_cam = T_base_cam* Delta`` then ``x* = Delta x`` and ``F`` estimates ``Delta``, so the
@@ -33,9 +38,25 @@ image again: ``T_base_cam* ~= T_base_cam F^-1``. In the flange frame, with the h
 transform ``X = T_flange_cam``, the flange target is ``g F_flange`` with
 ``F_flange = X F^-1 X^-1`` (:func:`flange_correction`).
 
-Defaults, measured on the simulated reference scene (plate 0.30 m ahead at the target; a
-known camera motion of up to 2 cm and 3 deg, one solve; numbers in the project README and
-``tests/transport/test_image_error.py``): see :data:`DEFAULT_EPSILON`, :data:`DEFAULT_TAU`.
+Measured on the simulated reference scene (plate 0.30 m ahead at the target, wall 0.5 m
+behind it; default settings; one solve; percent of the error removed by moving the camera
+by ``F^-1``, translation / rotation)::
+
+    camera motion           grid          cloud
+    x +2 cm, ry -3 deg      99.4 / 99.9   98.6 / 99.8
+    x +2 cm, ry +3 deg      99.4 / 99.7   98.4 / 99.8
+    y -2 cm, rx +3 deg      99.4 / 99.7   98.4 / 99.8
+    z +2 cm, rz +3 deg      99.9 / 94.1   99.9 / 93.0
+    z -2 cm, rz -3 deg      99.9 / 95.0  100.0 / 93.0
+    2 cm, 3 deg diagonal    98.9 / 98.4   99.0 / 97.7
+
+with RealSense-like noise (:func:`~geoservo.transport.measure.add_sensor_noise`, 1 mm at
+1 m, 1 % dropout) within 1 point of these. Parameter sweep (same motions, worst case over
+them): grid epsilon 1e-4 .. 1e-3 all >= 98 / 89 at tau = 1; tau = 0.1 drops translation to
+~80 % (mass is destroyed rather than moved), tau = 10 is like tau = 1 but slower; cloud
+epsilon 1e-5 .. 1e-4 m^2 all >= 98 / 89, the larger epsilon fastest and best. Whole image
+instead of the ROI band (wall included): the correction makes the translation error up to
+9 times WORSE. Defaults: :data:`DEFAULT_EPSILON`, :data:`DEFAULT_TAU`, ``tol = 1e-4``.
 """
 
 from __future__ import annotations

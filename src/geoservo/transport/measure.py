@@ -30,9 +30,12 @@ run of occupied bins, counted from the near end, that holds at least
 quantiles) widened by ``roi_margin`` on both sides is the band, the far edge clipped to the
 middle of the gap to the next surface behind it (the wall behind the plate never enters).
 Measured on the simulated reference scene (plate 0.30 m ahead, wall 0.5 m behind it): the
-band is [0.20, 0.40] m with the default margin; the whole-image measure (wall included)
-removes less of the motion in one solve than the band-limited one (see
-:mod:`geoservo.transport.image_error`).
+band is [0.20, 0.40] m with the default margin (0.1 m: ample for motions of a few cm and
+degrees, far from the wall); with the whole image instead (wall included, cut by the
+image border) one solve makes a 2 cm / 3 deg error worse, not better (see
+:mod:`geoservo.transport.image_error`). On the real reference frames the taught plate is
+at 0.87-0.95 m (band [0.77, 0.97] m) while the initial views see only 1.5-4 m: those
+frames have no mass in the band (:class:`EmptyMeasureError`) until the camera comes near.
 """
 
 from __future__ import annotations
