@@ -103,6 +103,11 @@ class ImageTermSettings:
         tau: KL marginal relaxation; None = :data:`DEFAULT_TAU` of the kind.
         tol: solver tolerance on the marginal error (log-ratio).
         max_iter: solver iteration cap (running out gives ``converged=False``).
+        fit: ``"edges"`` (default: Procrustes, then :func:`edge_fit` on edge normals and
+            depth) or ``"points"`` (weighted Procrustes of the whole map only; misses most
+            of a turn about the optical axis, see :func:`edge_fit`).
+        edge_sigma: Gaussian smoothing (cells) of the target mass whose gradient gives the
+            edge normals and strengths.
     """
 
     measure: MeasureSettings = field(default_factory=MeasureSettings)
