@@ -106,9 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repeats")
     b.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     b.set_defaults(func=_cmd_bench)
-    from geoservo.cli_live import register
+    from geoservo.cli_live import register as register_live
+    from geoservo.cli_transport import register as register_transport
 
-    register(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
+    register_live(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
+    register_transport(sub)  # transport: OT between two recorded depth frames
     return p
 
 
