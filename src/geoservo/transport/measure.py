@@ -310,9 +310,9 @@ def _normalised_grid(intrinsics: CameraIntrinsics) -> tuple[FloatArray, FloatArr
 
 
 def _block_sum(x: FloatArray, by: int, bx: int) -> FloatArray:
-    H, W = x.shape
-    cols = np.add.reduceat(x, np.arange(0, W, bx), axis=1) if bx > 1 else x
-    return np.add.reduceat(cols, np.arange(0, H, by), axis=0) if by > 1 else cols
+    """Sums over ``by x bx`` blocks of the last two axes (which they divide exactly)."""
+    *lead, H, W = x.shape
+    return x.reshape(*lead, H // by, by, W // bx, bx).sum(axis=(-3, -1))
 
 
 def depth_measure(
@@ -340,10 +340,14 @@ def depth_measure(
     ok = roi_pixels(d, intrinsics, band, _check_mask(settings, intrinsics))
     z = np.where(ok, d, 0.0)
     n_pix = float(by * bx)
+    xn, yn = _normalised_grid(intrinsics)
+    # one pass over the image: valid count, depth sum, and the x / y sums of the back-projection
     count = _block_sum(ok.astype(np.float64), by, bx)
+    zsum = _block_sum(z, by, bx)
+    xs = _block_sum(xn * z, by, bx)
+    ys = _block_sum(yn * z, by, bx)
     frac = count / n_pix
     keep = (frac >= settings.min_valid_fraction) & (count > 0)
-    zsum = _block_sum(z, by, bx)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_z = np.where(keep, zsum / np.maximum(count, 1.0), 0.0)
     mass = np.where(keep, zsum / n_pix if settings.mass == "depth" else frac, 0.0)
@@ -355,9 +359,6 @@ def depth_measure(
             "widen roi_band / roi_margin"
         )
     # centroid of the back-projected valid pixels of each cell
-    xn, yn = _normalised_grid(intrinsics)
-    xs = _block_sum(xn * z, by, bx)
-    ys = _block_sum(yn * z, by, bx)
     r_idx, c_idx = np.nonzero(keep)
     cnt = count[r_idx, c_idx]
     pts = np.stack([xs[r_idx, c_idx] / cnt, ys[r_idx, c_idx] / cnt, zsum[r_idx, c_idx] / cnt], 1)
