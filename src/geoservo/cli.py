@@ -24,6 +24,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.pose:
         scenario = scenario.with_initial(args.pose)
+    if args.mode or args.drive:
+        from dataclasses import replace
+
+        c = scenario.controller
+        scenario = replace(
+            scenario,
+            controller=replace(c, mode=args.mode or c.mode, drive=args.drive or c.drive),
+        )
     out = Path(args.out)
     max_frames = int(scenario.run.max_time * scenario.controller.camera_rate_hz) + 1
     bars: dict[str, tqdm] = {}
@@ -95,9 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run a scenario in simulation (default: the paper's)")
-    r.add_argument("--scenario", type=Path, default=None, help="scenario TOML (default: paper)")
+    r.add_argument(
+        "--scenario",
+        default=None,
+        help="scenario TOML, or the name of a shipped one: paper (default), disturbance",
+    )
     r.add_argument("--out", type=Path, default=Path("runs/paper"), help="output folder")
     r.add_argument("--pose", action="append", help="run only this initial pose (repeatable)")
+    r.add_argument("--mode", choices=["pose", "hybrid", "image"], help="override controller.mode")
+    r.add_argument("--drive", choices=["torque", "velocity"], help="override controller.drive")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=_cmd_run)

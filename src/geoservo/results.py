@@ -18,9 +18,13 @@ from geoservo.servo import RunLog
 
 
 def run_summary(run: RunLog) -> dict[str, Any]:
-    """The ``summary.json`` entry of one run."""
+    """The ``summary.json`` entry of one run.
+
+    Errors are to the taught pose ``g*``; with the image term the errors to the
+    image-estimated target (``final_image_*``) and the OT timing are added.
+    """
     loop = np.asarray(run.rows.get("loop_ms", [np.nan]), dtype=float)
-    return {
+    out: dict[str, Any] = {
         "name": run.name,
         "converged": bool(run.converged),
         "steps": int(run.steps),
@@ -33,6 +37,14 @@ def run_summary(run: RunLog) -> dict[str, Any]:
         "saturated_servo_steps": int(run.saturated_steps),
         "min_sigma_J_b": float(np.min(np.asarray(run.rows.get("sigma_min", [np.nan])))),
     }
+    if "remaining_position" in run.rows:
+        ot = np.asarray(run.rows["ot_ms"], dtype=float)
+        ran = ot[ot > 0]
+        out["final_image_position_error_m"] = run.last("remaining_position")
+        out["final_image_rotation_error_rad"] = run.last("remaining_rotation")
+        out["ot_ms_median"] = float(np.median(ran)) if ran.size else 0.0
+        out["ot_iterations_median"] = float(np.median(np.asarray(run.rows["ot_iterations"])))
+    return out
 
 
 def summary(scenario_name: str, runs: list[RunLog], extra: dict[str, Any] | None = None) -> dict:
@@ -54,9 +66,20 @@ def _atomic_write(path: Path, write: Any, suffix: str) -> None:
         raise
 
 
+def _json_safe(value: Any) -> Any:
+    """NaN / inf become null (strict JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 def write_summary(path: Path, content: dict[str, Any]) -> None:
     def w(tmp: str) -> None:
-        Path(tmp).write_text(json.dumps(content, indent=2) + "\n")
+        Path(tmp).write_text(json.dumps(_json_safe(content), indent=2, allow_nan=False) + "\n")
 
     _atomic_write(path, w, ".json")
 
@@ -72,12 +95,24 @@ def write_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def format_table(content: dict[str, Any]) -> str:
     """The run table the CLI prints."""
     head = f"{'pose':<10} {'converged':>9} {'steps':>6} {'pos mm':>8} {'rot deg':>8} {'d':>8} {'loop ms':>8}"
+    image = any("final_image_position_error_m" in r for r in content["runs"])
+    if image:
+        head += f" {'img mm':>8} {'img deg':>8} {'OT ms':>7}"
     lines = [head, "-" * len(head)]
     for r in content["runs"]:
-        lines.append(
+        line = (
             f"{r['name']:<10} {('yes' if r['converged'] else 'NO'):>9} {r['steps']:>6d} "
             f"{1e3 * r['final_position_error_m']:>8.3f} "
             f"{np.degrees(r['final_rotation_error_rad']):>8.4f} "
             f"{r['final_geodesic']:>8.4f} {r['loop_ms_median']:>8.2f}"
         )
+        if image and "final_image_position_error_m" in r:
+            line += (
+                f" {1e3 * r['final_image_position_error_m']:>8.3f}"
+                f" {np.degrees(r['final_image_rotation_error_rad']):>8.4f}"
+                f" {r['ot_ms_median']:>7.1f}"
+            )
+        lines.append(line)
+    if image:
+        lines.append("(pos/rot: to the taught pose; img: to the target the depth map gives)")
     return "\n".join(lines)
