@@ -186,12 +186,13 @@ def depth_in_metres(depth: object, intrinsics: CameraIntrinsics, depth_scale: fl
         )
     if arr.dtype == np.uint16:
         out = arr.astype(np.float64) * depth_scale
-        out[(arr == 0) | (arr == Z16_SATURATED)] = 0.0
+        out[arr == Z16_SATURATED] = 0.0  # 0 stays 0 (and is below any min_range > 0)
     else:
         out = arr.astype(np.float64, copy=True)
-        with np.errstate(invalid="ignore"):
-            out[~np.isfinite(out) | (out < 0)] = 0.0
-    out[~valid_mask(out, intrinsics)] = 0.0
+    # one test for NaN, inf, negative and out-of-range: NaN compares false
+    with np.errstate(invalid="ignore"):
+        inside = (out >= intrinsics.min_range) & (out <= intrinsics.max_range)
+    out[~inside] = 0.0
     return out
 
 
@@ -272,10 +273,15 @@ def roi_pixels(
     band: tuple[float, float],
     roi_mask: BoolArray | None = None,
 ) -> BoolArray:
-    """Full-resolution mask of the pixels that may carry mass: valid, in band, in mask."""
-    ok = valid_mask(depth_m, intrinsics)
+    """Full-resolution mask of the pixels that may carry mass: valid, in band, in mask.
+
+    The band is clipped to the camera's range, so one comparison each side also
+    rejects invalid readings (NaN compares false, 0 is below ``min_range``).
+    """
+    near = max(band[0], intrinsics.min_range)
+    far = min(band[1], intrinsics.max_range)
     with np.errstate(invalid="ignore"):
-        ok &= (depth_m >= band[0]) & (depth_m <= band[1])
+        ok = (depth_m >= near) & (depth_m <= far)
     if roi_mask is not None:
         ok &= roi_mask
     return ok
@@ -299,20 +305,14 @@ def cell_intrinsics(intrinsics: CameraIntrinsics, resolution: tuple[int, int]) -
 
 
 @functools.lru_cache(maxsize=8)
-def _normalised_grid(intrinsics: CameraIntrinsics) -> tuple[FloatArray, FloatArray]:
-    """``(u - cx) / fx`` and ``(v - cy) / fy`` over the image (cached per camera)."""
+def _normalised_axes(intrinsics: CameraIntrinsics) -> tuple[FloatArray, FloatArray]:
+    """``(u - cx) / fx`` over the columns and ``(v - cy) / fy`` over the rows (cached)."""
     H, W = intrinsics.shape
     xn = (np.arange(W, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
     yn = (np.arange(H, dtype=np.float64) - intrinsics.cy) / intrinsics.fy
-    X = np.broadcast_to(xn[None, :], (H, W))
-    Y = np.broadcast_to(yn[:, None], (H, W))
-    return X, Y
-
-
-def _block_sum(x: FloatArray, by: int, bx: int) -> FloatArray:
-    """Sums over ``by x bx`` blocks of the last two axes (which they divide exactly)."""
-    *lead, H, W = x.shape
-    return x.reshape(*lead, H // by, by, W // bx, bx).sum(axis=(-3, -1))
+    xn.setflags(write=False)
+    yn.setflags(write=False)
+    return xn, yn
 
 
 def depth_measure(
@@ -340,12 +340,16 @@ def depth_measure(
     ok = roi_pixels(d, intrinsics, band, _check_mask(settings, intrinsics))
     z = np.where(ok, d, 0.0)
     n_pix = float(by * bx)
-    xn, yn = _normalised_grid(intrinsics)
-    # one pass over the image: valid count, depth sum, and the x / y sums of the back-projection
-    count = _block_sum(ok.astype(np.float64), by, bx)
-    zsum = _block_sum(z, by, bx)
-    xs = _block_sum(xn * z, by, bx)
-    ys = _block_sum(yn * z, by, bx)
+    # Separable block sums, one pass over the image per direction: the back-projected
+    # x = xn(u) z and y = yn(v) z sums factor as column / row weights of the partial sums.
+    xn, yn = _normalised_axes(intrinsics)
+    z_rows = z.reshape(rows, by, W).sum(axis=1)  # (rows, W): summed over the rows of a block
+    ok_rows = ok.reshape(rows, by, W).sum(axis=1, dtype=np.float64)
+    count = ok_rows.reshape(rows, cols, bx).sum(axis=2)
+    zsum = z_rows.reshape(rows, cols, bx).sum(axis=2)
+    xs = (z_rows * xn).reshape(rows, cols, bx).sum(axis=2)
+    z_cols = z.reshape(H, cols, bx).sum(axis=2)  # (H, cols)
+    ys = (z_cols * yn[:, None]).reshape(rows, by, cols).sum(axis=1)
     frac = count / n_pix
     keep = (frac >= settings.min_valid_fraction) & (count > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
