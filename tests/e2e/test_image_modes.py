@@ -17,12 +17,12 @@ def _errors_to(T_flange: np.ndarray, T_true: SE3) -> tuple[float, float]:
     return float(np.linalg.norm(rel.translation)), float(np.degrees(SO3(rel.rotation).angle()))
 
 
-def _disturbed(mode: str) -> tuple[ExperimentResult, SE3]:
+def _disturbed(mode: str, drive: str = "torque") -> tuple[ExperimentResult, SE3]:
     s = load_scenario("disturbance")
     s = replace(
         s,
         initial=(InitialPose("taught", s.target_q),),
-        controller=replace(s.controller, mode=mode),
+        controller=replace(s.controller, mode=mode, drive=drive),
         run=replace(s.run, snapshot_steps=(0,)),
     )
     result = run_experiment(s)
@@ -44,9 +44,11 @@ def test_pose_mode_converges_to_the_stale_pose(shipped_scenario_exists: None) ->
     assert pos_true > 0.03  # ... which is 3.7 cm off the moved feature
 
 
-@pytest.mark.parametrize("mode", ["hybrid", "image"])
-def test_image_modes_follow_the_moved_feature(mode: str) -> None:
-    result, T_true = _disturbed(mode)
+@pytest.mark.parametrize(
+    ("mode", "drive"), [("hybrid", "torque"), ("image", "torque"), ("hybrid", "velocity")]
+)
+def test_image_modes_follow_the_moved_feature(mode: str, drive: str) -> None:
+    result, T_true = _disturbed(mode, drive)
     run = result.runs[0]
     assert run.converged
     pos, rot = _errors_to(np.asarray(run.rows["T_base_flange"][-1]), T_true)
