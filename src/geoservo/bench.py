@@ -158,26 +158,30 @@ def _image_term_rows(
 
     hybrid = replace(scenario, controller=replace(scenario.controller, mode="hybrid"))
     taught = teach(sim, hybrid, model)
-    D = SE3.from_xyz_rpy([0.01, -0.005, 0.005], [0.0, 0.01, 0.02])
+    # consecutive camera frames of a smooth relative motion (1 cm, 1.2 deg over 24 frames at
+    # 30 Hz), as the servo sees them: each solve is warm-started from the previous frame
+    D = SE3.from_xyz_rpy([0.008, -0.005, 0.004], [0.0, 0.01, 0.02])
+    n_frames = 24
     frames = []
-    for k in range(4):
-        sim.set_feature_pose(SE3.exp(D.log() * (k + 1) / 4) @ taught.T_base_feature)
+    for i in range(n_frames):
+        sim.set_feature_pose(SE3.exp(D.log() * (i + 1) / n_frames) @ taught.T_base_feature)
         frames.append(sim.render_depth())
     intr = scenario.camera.intrinsics
     data = model.create_data()
     term = build_image_term(hybrid, taught.depth, taught.T_base_flange)
     assert term is not None
     q = np.asarray(scenario.target_q)
-    k = [0]
+    counter = [0]
 
     def camera_step() -> None:
-        frame = frames[k[0] % len(frames)]
-        k[0] += 1
+        i = counter[0] % (2 * n_frames - 2)
+        frame = frames[i if i < n_frames else 2 * n_frames - 2 - i]  # back and forth
+        counter[0] += 1
         terms = compute_terms(model, data, q, np.zeros(6))
         term.on_frame(frame, intr, terms.T_base_flange)
         law.step(terms, target, LawState(), term.wrench(terms, law.gains))
 
-    n = max(5, repeats // 10)
+    n = max(2 * n_frames, repeats // 4)
     ours = _median_ms(camera_step, n)
     cold_iters: list[int] = []
 

@@ -135,6 +135,7 @@ _TOP = {
     "camera",
     "plant",
     "model",
+    "transport",
 }
 
 
