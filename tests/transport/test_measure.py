@@ -16,7 +16,7 @@ from geoservo.transport.measure import (
 )
 
 INTR = CameraIntrinsics()  # 640 x 480, fx = fy = 385
-SET = MeasureSettings()  # (60, 80): 8 x 8 blocks
+SET = MeasureSettings(resolution=(60, 80))  # 8 x 8 blocks
 BAND = (0.1, 4.0)
 
 
@@ -82,7 +82,7 @@ def test_partially_invalid_blocks_count_only_valid_pixels() -> None:
     assert m.mass[0, 0] == pytest.approx(0.25)  # valid fraction 1/2 times depth 0.5
     assert m.depth[0, 0] == pytest.approx(0.5)  # the mean of the valid pixels only
     assert m.mass[0, 1] == 0.0
-    uni = depth_measure(d, INTR, MeasureSettings(mass="uniform"), BAND)
+    uni = depth_measure(d, INTR, MeasureSettings(resolution=(60, 80), mass="uniform"), BAND)
     assert uni.mass[0, 0] == pytest.approx(0.5) and uni.mass[1, 1] == pytest.approx(1.0)
 
 

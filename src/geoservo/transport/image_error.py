@@ -56,7 +56,15 @@ them): grid epsilon 1e-4 .. 1e-3 all >= 98 / 89 at tau = 1; tau = 0.1 drops tran
 ~80 % (mass is destroyed rather than moved), tau = 10 is like tau = 1 but slower; cloud
 epsilon 1e-5 .. 1e-4 m^2 all >= 98 / 89, the larger epsilon fastest and best. Whole image
 instead of the ROI band (wall included): the correction makes the translation error up to
-9 times WORSE. Defaults: :data:`DEFAULT_EPSILON`, :data:`DEFAULT_TAU`, ``tol = 1e-4``.
+9 times WORSE.
+
+The numbers above are at 60 x 80. The default working resolution is 30 x 40 with
+``tol = 1e-3``, chosen by measurement for camera rate: one warm-started frame of the
+hybrid law takes ~9 ms instead of ~28 ms, and one solve still removes >= 96 % of the
+translation and >= 76 % of the rotation of every motion above (worst: a 3 deg turn about
+the optical axis combined with 2 cm along it); iterated every frame in the closed loop the
+final alignment is within 0.7 mm and 0.05 deg of a displaced feature (measured on the
+disturbance scenario). Defaults: :data:`DEFAULT_EPSILON`, :data:`DEFAULT_TAU`.
 """
 
 from __future__ import annotations
@@ -86,8 +94,11 @@ FloatArray = NDArray[np.float64]
 
 log = logging.getLogger(__name__)
 
-#: entropic regularisation per measure kind: grid in (1/cols)^2 cost units, cloud in m^2
-DEFAULT_EPSILON = {"grid": 5e-4, "cloud": 1e-4}
+#: entropic regularisation per measure kind: cloud in m^2; grid in (1/cols)^2 cost units,
+#: where the default scales with the resolution (``GRID_EPSILON_CELLS2 / cols^2``: the same
+#: blur of ~1.8 cells at any resolution; 2e-3 at 40 columns, 5e-4 at 80)
+DEFAULT_EPSILON = {"grid": 2e-3, "cloud": 1e-4}
+GRID_EPSILON_CELLS2 = 3.2
 #: marginal relaxation per measure kind (masses are normalised: the target has mass 1)
 DEFAULT_TAU = {"grid": 1.0, "cloud": 1.0}
 
@@ -113,7 +124,7 @@ class ImageTermSettings:
     measure: MeasureSettings = field(default_factory=MeasureSettings)
     epsilon: float | None = None
     tau: float | None = None
-    tol: float = 1e-4
+    tol: float = 1e-3
     max_iter: int = 1000
     fit: Literal["edges", "points"] = "edges"
     edge_sigma: float = 1.0
@@ -131,7 +142,11 @@ class ImageTermSettings:
     @property
     def eps(self) -> float:
         """The epsilon in use."""
-        return float(DEFAULT_EPSILON[self.kind] if self.epsilon is None else self.epsilon)
+        if self.epsilon is not None:
+            return float(self.epsilon)
+        if self.kind == "grid":
+            return GRID_EPSILON_CELLS2 / float(self.measure.resolution[1]) ** 2
+        return float(DEFAULT_EPSILON[self.kind])
 
     @property
     def tau_value(self) -> float:
@@ -293,7 +308,7 @@ def _back_project(intr: CameraIntrinsics, rows: FloatArray, cols: FloatArray, z:
 
 
 #: Gauss-Newton steps of the edge fit (it starts from the point fit; 2-3 suffice)
-EDGE_FIT_STEPS = 4
+EDGE_FIT_STEPS = 2
 
 
 def edge_fit(

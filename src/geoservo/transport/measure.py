@@ -81,8 +81,10 @@ class MeasureSettings:
             ``"cloud"`` at the same resolution and solves faster, see
             :mod:`geoservo.transport.image_error`) or ``"cloud"`` (camera-frame 3-D
             points, dense solver).
-        resolution: working (rows, cols); must divide the image size. Default (60, 80):
-            8 x 8 pixel blocks of a 480 x 640 image.
+        resolution: working (rows, cols); must divide the image size. Default (30, 40):
+            16 x 16 pixel blocks of a 480 x 640 image (camera rate; (60, 80) is more
+            accurate per solve and about 3 times slower, see
+            :mod:`geoservo.transport.image_error`).
         mass: ``"depth"`` (the paper: mass = depth) or ``"uniform"`` (mass = 1 per pixel).
         roi_band: (near, far) depth band in metres, or None to take it from the taught
             target (:func:`auto_roi_band`).
@@ -96,7 +98,7 @@ class MeasureSettings:
     """
 
     kind: MeasureKind = "grid"
-    resolution: tuple[int, int] = (60, 80)
+    resolution: tuple[int, int] = (30, 40)
     mass: MassKind = "depth"
     roi_band: tuple[float, float] | None = None
     roi_margin: float = 0.10
@@ -171,6 +173,21 @@ def depth_in_metres(depth: object, intrinsics: CameraIntrinsics, depth_scale: fl
         ValueError: wrong ndim, unsupported dtype, or a size that does not match the
             intrinsics.
     """
+    arr = _checked_image(depth, intrinsics)
+    if arr.dtype == np.uint16:
+        out = arr.astype(np.float64) * depth_scale
+        out[arr == Z16_SATURATED] = 0.0  # 0 stays 0 (and is below any min_range > 0)
+    else:
+        out = arr.astype(np.float64, copy=True)
+    # one test for NaN, inf, negative and out-of-range: NaN compares false
+    with np.errstate(invalid="ignore"):
+        inside = (out >= intrinsics.min_range) & (out <= intrinsics.max_range)
+    out[~inside] = 0.0
+    return out
+
+
+def _checked_image(depth: object, intrinsics: CameraIntrinsics) -> NDArray[np.generic]:
+    """The depth image as an array, after the ndim / dtype / size checks."""
     arr = np.asarray(depth)
     if arr.ndim != 2:
         raise ValueError(f"depth image must be 2-D (H, W), got shape {arr.shape}; pass one frame at a time")
@@ -184,16 +201,7 @@ def depth_in_metres(depth: object, intrinsics: CameraIntrinsics, depth_scale: fl
             f"depth image shape {arr.shape} does not match the camera intrinsics "
             f"{intrinsics.shape} (height, width); pass the intrinsics of the camera that took it"
         )
-    if arr.dtype == np.uint16:
-        out = arr.astype(np.float64) * depth_scale
-        out[arr == Z16_SATURATED] = 0.0  # 0 stays 0 (and is below any min_range > 0)
-    else:
-        out = arr.astype(np.float64, copy=True)
-    # one test for NaN, inf, negative and out-of-range: NaN compares false
-    with np.errstate(invalid="ignore"):
-        inside = (out >= intrinsics.min_range) & (out <= intrinsics.max_range)
-    out[~inside] = 0.0
-    return out
+    return arr
 
 
 def _check_mask(settings: MeasureSettings, intrinsics: CameraIntrinsics) -> BoolArray | None:
@@ -268,7 +276,7 @@ def auto_roi_band(
 
 
 def roi_pixels(
-    depth_m: FloatArray,
+    depth_m: NDArray[np.floating],
     intrinsics: CameraIntrinsics,
     band: tuple[float, float],
     roi_mask: BoolArray | None = None,
@@ -278,7 +286,7 @@ def roi_pixels(
     The band is clipped to the camera's range, so one comparison each side also
     rejects invalid readings (NaN compares false, 0 is below ``min_range``).
     """
-    near = max(band[0], intrinsics.min_range)
+    near = max(band[0], intrinsics.min_range, 1e-6)  # a 0 (no reading) never counts
     far = min(band[1], intrinsics.max_range)
     with np.errstate(invalid="ignore"):
         ok = (depth_m >= near) & (depth_m <= far)
@@ -328,7 +336,7 @@ def depth_measure(
             divide the image size.
         EmptyMeasureError: no mass inside the region of interest.
     """
-    d = depth_in_metres(depth, intrinsics)
+    arr = _checked_image(depth, intrinsics)
     rows, cols = settings.resolution
     H, W = intrinsics.shape
     if H % rows or W % cols:
@@ -337,19 +345,26 @@ def depth_measure(
             "pick e.g. (60, 80) or (120, 160) for 480 x 640"
         )
     by, bx = H // rows, W // cols
-    ok = roi_pixels(d, intrinsics, band, _check_mask(settings, intrinsics))
-    z = np.where(ok, d, 0.0)
+    # float32 over the full-resolution image (sums of at most a block are exact enough),
+    # float64 from the block sums on
+    # invalid readings need no separate pass: the band (clipped to the camera's range) rejects
+    # 0, NaN, inf, negative and saturated values (65535 * 1 mm = 65.5 m) alike
+    d32 = arr.astype(np.float32)
+    if arr.dtype == np.uint16:
+        d32 *= np.float32(0.001)
+    ok = roi_pixels(d32, intrinsics, band, _check_mask(settings, intrinsics))
+    z = d32 * ok
     n_pix = float(by * bx)
-    # Separable block sums, one pass over the image per direction: the back-projected
-    # x = xn(u) z and y = yn(v) z sums factor as column / row weights of the partial sums.
+    # Separable block sums, one pass over the image: the back-projected x = xn(u) z and
+    # y = yn(v) z sums factor into column / row weights of the partial sums.
     xn, yn = _normalised_axes(intrinsics)
-    z_rows = z.reshape(rows, by, W).sum(axis=1)  # (rows, W): summed over the rows of a block
-    ok_rows = ok.reshape(rows, by, W).sum(axis=1, dtype=np.float64)
-    count = ok_rows.reshape(rows, cols, bx).sum(axis=2)
-    zsum = z_rows.reshape(rows, cols, bx).sum(axis=2)
-    xs = (z_rows * xn).reshape(rows, cols, bx).sum(axis=2)
-    z_cols = z.reshape(H, cols, bx).sum(axis=2)  # (H, cols)
-    ys = (z_cols * yn[:, None]).reshape(rows, by, cols).sum(axis=1)
+    z_rows = z.reshape(rows, by, W).sum(axis=1)  # (rows, W): summed over a block's rows
+    zy_rows = (z * yn.astype(np.float32)[:, None]).reshape(rows, by, W).sum(axis=1)
+    ok_rows = ok.reshape(rows, by, W).sum(axis=1, dtype=np.int32)
+    count = ok_rows.reshape(rows, cols, bx).sum(axis=2).astype(np.float64)
+    zsum = z_rows.reshape(rows, cols, bx).sum(axis=2, dtype=np.float64)
+    xs = (z_rows * xn.astype(np.float32)).reshape(rows, cols, bx).sum(axis=2, dtype=np.float64)
+    ys = zy_rows.reshape(rows, cols, bx).sum(axis=2, dtype=np.float64)
     frac = count / n_pix
     keep = (frac >= settings.min_valid_fraction) & (count > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
