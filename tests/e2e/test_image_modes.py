@@ -73,3 +73,20 @@ def test_hybrid_converges_from_the_four_paper_poses() -> None:
         assert run.converged, run.name
         assert run.last("position_error") < 1e-3, run.name
         assert np.degrees(run.last("rotation_error")) < 0.1, run.name
+
+
+def test_hybrid_follows_the_moved_feature_through_sensor_noise() -> None:
+    """RealSense-like depth noise (1 mm at 1 m, growing with z^2) and 1 % pixel dropout."""
+    s = load_scenario("disturbance")
+    s = replace(
+        s,
+        initial=(InitialPose("taught", s.target_q),),
+        run=replace(s.run, snapshot_steps=(0,)),
+        noise=(0.001, 0.01),
+    )
+    result = run_experiment(s)
+    run = result.runs[0]
+    assert run.converged
+    T_true = s.scene.feature_offset @ result.teaching.T_base_flange
+    pos, rot = _errors_to(np.asarray(run.rows["T_base_flange"][-1]), T_true)
+    assert pos < 2e-3 and rot < 0.5
