@@ -73,8 +73,10 @@ class CameraIntrinsics:
 
     def scaled(self, factor: float) -> CameraIntrinsics:
         """Intrinsics of the image resized by ``factor`` (e.g. 0.125 for 640 -> 80)."""
-        w = round(self.width * factor)
-        h = round(self.height * factor)
+        return self.resized(round(self.width * factor), round(self.height * factor))
+
+    def resized(self, w: int, h: int) -> CameraIntrinsics:
+        """Intrinsics of the image resampled to ``w x h`` pixels (pixel centres kept)."""
         sx = w / self.width
         sy = h / self.height
         return CameraIntrinsics(

@@ -298,18 +298,7 @@ def roi_pixels(
 def cell_intrinsics(intrinsics: CameraIntrinsics, resolution: tuple[int, int]) -> CameraIntrinsics:
     """Pinhole model of the (rows, cols) working grid (cell centres as pixels)."""
     rows, cols = resolution
-    sy = rows / intrinsics.height
-    sx = cols / intrinsics.width
-    return CameraIntrinsics(
-        width=cols,
-        height=rows,
-        fx=intrinsics.fx * sx,
-        fy=intrinsics.fy * sy,
-        cx=(intrinsics.cx + 0.5) * sx - 0.5,
-        cy=(intrinsics.cy + 0.5) * sy - 0.5,
-        min_range=intrinsics.min_range,
-        max_range=intrinsics.max_range,
-    )
+    return intrinsics.resized(cols, rows)
 
 
 @functools.lru_cache(maxsize=8)
