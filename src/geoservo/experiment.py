@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from geoservo.control.servo_law import ServoLaw
 from geoservo.lie import SE3
@@ -113,14 +113,15 @@ def validate(scenario: Scenario, model: ArmModel) -> None:
         raise ScenarioError(str(exc)) from exc
 
 
-def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
-    """Move to the target, place the feature, record the target depth map.
+def place_feature(sim: Simulator, scenario: Scenario, q: ArrayLike) -> SE3:
+    """Put the arm at rest at ``q`` and the feature where the scenario says, seen from there.
+
+    Returns ``T_base_feature``.
 
     Raises:
-        ScenarioError: if the whole plate is not in view at the target.
+        ScenarioError: if the whole plate is not in view from ``q``.
     """
-    q = np.asarray(scenario.target_q)
-    sim.reset(q)
+    sim.reset(np.asarray(q, dtype=np.float64))
     T_cam = sim.camera_pose()
     T_feature = scenario.scene.feature_pose_for(T_cam)
     whole, _ = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
@@ -130,6 +131,17 @@ def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
             "target pose; place it in front of the target camera (or omit feature_pose)"
         )
     sim.set_feature_pose(T_feature)
+    return T_feature
+
+
+def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
+    """Move to the target, place the feature, record the target depth map.
+
+    Raises:
+        ScenarioError: if the whole plate is not in view at the target.
+    """
+    q = np.asarray(scenario.target_q)
+    T_feature = place_feature(sim, scenario, q)
     depth = sim.render_depth()
     T_target = forward_kinematics(model, model.create_data(), q)
     return Teaching(T_target, T_feature, depth)

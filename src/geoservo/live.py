@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
-from geoservo.experiment import build_image_term, build_law, loop_settings
+from geoservo.experiment import build_image_term, build_law, loop_settings, place_feature
 from geoservo.hardware.errors import RecordingError
 from geoservo.hardware.guarded import GuardedArm
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
@@ -465,25 +465,8 @@ class Recorder:
 
 
 def _place_feature(sim: Any, scenario: Scenario, q_taught: ArrayLike) -> SE3:
-    """Place the feature as :func:`geoservo.experiment.teach` does, seen from ``q_taught``.
-
-    Leaves the arm at rest at ``q_taught``. Raises :class:`ScenarioError` if the
-    plate is not wholly in view there.
-    """
-    from geoservo.sim.scene import feature_in_view
-
-    sim.reset(np.asarray(q_taught, dtype=np.float64))
-    T_cam = sim.camera_pose()
-    T_feature = scenario.scene.feature_pose_for(T_cam)
-    whole, _ = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
-    if not whole:
-        raise ScenarioError(
-            "scene.feature_pose: the feature is not (wholly) in view of the camera at the "
-            "taught joint angles; place it in front of the camera (or omit feature_pose)"
-        )
-    sim.set_feature_pose(T_feature)
-    result: SE3 = T_feature
-    return result
+    """Place the feature as :func:`geoservo.experiment.teach` does, seen from ``q_taught``."""
+    return place_feature(sim, scenario, q_taught)
 
 
 def _check_q(model: ArmModel, q: ArrayLike, name: str) -> FloatArray:
