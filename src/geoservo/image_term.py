@@ -60,7 +60,8 @@ class ImageServoSettings:
 
     Attributes:
         mode: "hybrid" or "image".
-        ot_update: "every_frame" (re-solve each frame, warm-started) or "init" (solve once).
+        ot_update: "every_frame" (re-solve each frame, warm-started) or "init" (solve until
+            one estimate is accepted, then carry it with the arm's motion).
         horizon: ``h`` (s) of the minimum-energy steering.
         trust_translation: (m) largest correction accepted (hybrid) or applied per frame (image).
         trust_rotation: (rad) the same for rotation.
@@ -171,7 +172,6 @@ class ImageTerm:
                 ran=True,
             )
         ms = 1e3 * (time.perf_counter() - t0)
-        self._solved = True
         F = err.F @ self.bias_inverse
         finite = bool(np.all(np.isfinite(F.matrix)))
         image_error = float(np.linalg.norm(F.log())) if finite else float("nan")
@@ -185,7 +185,10 @@ class ImageTerm:
             elif self._within_trust(correction):
                 self.estimate = T_base_flange @ correction
                 accepted = True
-        elif not err.converged:
+        # "init": solve until one estimate is accepted (the start may be outside the
+        # trust region or the feature outside the region of interest), then never again
+        self._solved = accepted
+        if not err.converged:
             log.warning(
                 "OT did not reach its tolerance (marginal error %.2e after %d iterations); "
                 "keeping the previous target estimate",
