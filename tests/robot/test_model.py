@@ -66,6 +66,7 @@ def test_kinematics_and_dynamics_match_mujoco(arm: ArmModel, sim: Simulator) -> 
 
     data = arm.create_data()
     rng = np.random.default_rng(2)
+    offset: float | None = None  # the two engines may put the zero of potential energy elsewhere
     for q in random_configurations(30, seed=3):
         sim.reset(q, rng.normal(size=6))
         np.testing.assert_allclose(
@@ -79,14 +80,11 @@ def test_kinematics_and_dynamics_match_mujoco(arm: ArmModel, sim: Simulator) -> 
         sim.data.qvel[:] = 0.0
         mujoco.mj_forward(sim.model, sim.data)
         np.testing.assert_allclose(gravity_torque(arm, data, q), sim.data.qfrc_bias, atol=1e-10)
-        # potential energy differences agree (the two engines may use different zeros)
+        # potential energies differ by one constant over all configurations
         pe_mj, _ = sim.mechanical_energy()
-        pe_pin = potential_energy(arm, data, q)
-        if q is random_configurations(30, seed=3)[0]:
-            offset = pe_mj - pe_pin
-        else:
-            offset = locals().get("offset", pe_mj - pe_pin)
-        assert pe_mj - pe_pin == pytest.approx(offset, abs=1e-9)
+        diff = pe_mj - potential_energy(arm, data, q)
+        offset = diff if offset is None else offset
+        assert diff == pytest.approx(offset, abs=1e-9)
 
 
 def test_arm_model_reproduces_recorded_real_poses(arm: ArmModel, reference_dir: Path) -> None:

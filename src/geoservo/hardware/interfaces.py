@@ -80,15 +80,8 @@ class Device:
 
 
 @runtime_checkable
-class Arm(Protocol):
-    """A 6-DOF arm: read joint state, command torque or flange body velocity.
-
-    Use as a context manager: ``with arm: ...`` connects, and on exit (normal
-    or by exception) stops the arm and disconnects.
-    """
-
-    #: Drives this arm accepts: a subset of {"torque", "velocity"}.
-    drives: frozenset[str]
+class Connectable(Protocol):
+    """Something with ``connect``/``disconnect`` that is used as a context manager."""
 
     def connect(self) -> None: ...
 
@@ -102,6 +95,18 @@ class Arm(Protocol):
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None: ...
+
+
+@runtime_checkable
+class Arm(Connectable, Protocol):
+    """A 6-DOF arm: read joint state, command torque or flange body velocity.
+
+    Use as a context manager: ``with arm: ...`` connects, and on exit (normal
+    or by exception) stops the arm and disconnects.
+    """
+
+    #: Drives this arm accepts: a subset of {"torque", "velocity"}.
+    drives: frozenset[str]
 
     def read_joint_state(self) -> JointState:
         """Latest joint angles and velocities."""
@@ -121,21 +126,8 @@ class Arm(Protocol):
 
 
 @runtime_checkable
-class DepthCamera(Protocol):
+class DepthCamera(Connectable, Protocol):
     """A depth camera giving metric depth frames."""
-
-    def connect(self) -> None: ...
-
-    def disconnect(self) -> None: ...
-
-    def __enter__(self) -> Self: ...
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None: ...
 
     @property
     def intrinsics(self) -> CameraIntrinsics: ...

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics
-from geoservo.lie import SE3, SO3
+from geoservo.lie import SE3
 from geoservo.robot.model import DEFAULT_ARMATURE, default_urdf_path
 
 _FALSE = mujoco.mjtLimited.mjLIMITED_FALSE
@@ -262,7 +262,6 @@ def feature_in_view(
 __all__ = [
     "CAMERA_NAME",
     "FEATURE_BODY",
-    "SO3",
     "CameraMount",
     "PlantSettings",
     "SceneSettings",
