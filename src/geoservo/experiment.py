@@ -124,7 +124,12 @@ def place_feature(sim: Simulator, scenario: Scenario, q: ArrayLike) -> SE3:
     sim.reset(np.asarray(q, dtype=np.float64))
     T_cam = sim.camera_pose()
     T_feature = scenario.scene.feature_pose_for(T_cam)
-    whole, _ = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
+    whole, frac = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
+    if not whole and scenario.scene.from_depth is not None:
+        raise ScenarioError(
+            f"scene.from_depth: only {100 * frac:.0f} % of the recorded scene is in view at the "
+            "target pose; set target.q to the recording's joint angles (its q_vals)"
+        )
     if not whole:
         raise ScenarioError(
             "scene.feature_pose: the feature is not (wholly) in view of the camera at the "
@@ -184,7 +189,7 @@ def run_experiment(
                 sim.camera_pose(), T_feature_now, scenario.scene, scenario.camera.intrinsics
             )
             if frac == 0.0:
-                log.warning("%s: no corner of the plate is in view at the initial pose", pose.name)
+                log.warning("%s: the feature is not in view at the initial pose", pose.name)
             arm, camera, pacer = SimArm(sim), SimCamera(sim, noise=noise), SimPacer(sim)
             image_term = build_image_term(scenario, teaching.depth, teaching.T_base_flange)
             with arm:

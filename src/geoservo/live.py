@@ -202,16 +202,15 @@ def load_target(path: str | Path) -> TargetFile:
         scale = TARGET_DEPTH_SCALE
         if "depth_scale" in data.files:
             scale = float(np.asarray(data["depth_scale"]).reshape(-1)[0])
-        if "depth_m" in data.files:
-            depth = depth_to_metres(np.asarray(data["depth_m"], dtype=np.float64))
-        elif "depth_image" in data.files:
-            raw = np.asarray(data["depth_image"])
+        key = "depth_m" if "depth_m" in data.files else "depth_image"
+        if key in data.files:
+            raw = np.asarray(data[key])
             if raw.ndim != 2:
-                raise TargetFileError(f"{p}: key 'depth_image' must be (H, W), got shape {raw.shape}")
+                raise TargetFileError(f"{p}: key '{key}' must be (H, W), got shape {raw.shape}")
             try:
-                depth = depth_to_metres(raw, scale)
+                depth = depth_to_metres(raw.astype(np.float64) if key == "depth_m" else raw, scale)
             except ValueError as exc:
-                raise TargetFileError(f"{p}: key 'depth_image': {exc}") from exc
+                raise TargetFileError(f"{p}: key '{key}': {exc}") from exc
         else:
             raise TargetFileError(
                 f"{p}: missing key 'depth_image' (or 'depth_m'); the file has {sorted(data.files)}"

@@ -14,7 +14,8 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 ``[controller.limits] joint_speed, linear_speed, angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
 ``[scene] plate_size, hole_size, plate_thickness, plate_distance,
-backing_distance, backing_size, feature_pose, feature_offset``;
+backing_distance, backing_size, feature_pose, feature_offset, from_depth`` (a recorded depth frame
+whose simulated twin replaces the plate, :mod:`geoservo.sim.twin`);
 ``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
 ``[plant] timestep, integrator, armature, joint_damping, joint_limits``;
 ``[model] armature, mass_scale`` (the controller's model; perturb it here).
@@ -39,6 +40,7 @@ from geoservo.control.servo_law import SpeedLimits
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmParameters
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
+from geoservo.sim.twin import DepthScene
 
 MODES = ("pose", "hybrid", "image")
 OT_UPDATES = ("every_frame", "init")
@@ -276,7 +278,7 @@ def _run(t: Mapping[str, Any]) -> RunSettings:
     )
 
 
-def _scene(t: Mapping[str, Any]) -> SceneSettings:
+def _scene(t: Mapping[str, Any], camera: CameraMount, folder: Path) -> SceneSettings:
     numeric = [
         "plate_size",
         "hole_size",
@@ -285,8 +287,15 @@ def _scene(t: Mapping[str, Any]) -> SceneSettings:
         "backing_distance",
         "backing_size",
     ]
-    _check_keys(t, {*numeric, "feature_pose", "feature_offset"}, "scene")
+    _check_keys(t, {*numeric, "feature_pose", "feature_offset", "from_depth"}, "scene")
     kwargs: dict[str, Any] = {k: _number(t[k], f"scene.{k}") for k in numeric if k in t}
+    if "from_depth" in t:
+        if "feature_pose" in t:
+            raise ScenarioError(
+                "scene.feature_pose: not with scene.from_depth (the recording places the twin); "
+                "remove one of them"
+            )
+        kwargs["from_depth"] = depth_scene(t["from_depth"], camera, folder)
     if "feature_pose" in t:
         kwargs["feature_pose"] = _transform(t["feature_pose"], "scene.feature_pose")
     if "feature_offset" in t:
@@ -295,6 +304,57 @@ def _scene(t: Mapping[str, Any]) -> SceneSettings:
         return SceneSettings(**kwargs)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
+
+
+def depth_scene(value: Any, camera: CameraMount, folder: Path) -> DepthScene:
+    """``[scene] from_depth``: read the recorded frame (one reader: ``live.load_target``).
+
+    A relative path resolves against ``folder`` (the scenario file's). The twin is
+    placed by the file's flange pose and its ``T_flange_cam``, else ``camera.hand_eye``;
+    its intrinsics are the file's, else ``[camera]``'s. The mesh is built here, so a
+    frame with no surface fails now.
+
+    Raises:
+        ScenarioError: missing or unreadable file, no pose, wrong shapes, no valid pixel;
+            the message starts with ``scene.from_depth``.
+    """
+    from geoservo.live import load_target
+    from geoservo.sim.twin import TwinError
+
+    w = "scene.from_depth"
+    if not isinstance(value, str) or not value:
+        raise ScenarioError(f"{w}: expected the path of a depth frame (.npz), got {value!r}")
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        path = folder / path
+    if not path.is_file():
+        raise ScenarioError(
+            f"{w}: file {path} not found (a relative path resolves against the scenario's folder {folder})"
+        )
+    try:
+        frame = load_target(path)
+        T_base_flange = frame.target_pose()
+    except ValueError as exc:  # TargetFileError: the message names the file and the key
+        raise ScenarioError(f"{w}: {exc}") from exc
+    T_flange_cam = camera.T_flange_cam
+    if frame.T_flange_cam is not None:
+        try:
+            T_flange_cam = SE3.from_matrix(frame.T_flange_cam, project=True)
+        except ValueError as exc:
+            raise ScenarioError(f"{w}: {path}: key 'T_flange_cam' is not a rigid transform: {exc}") from exc
+    intrinsics = frame.intrinsics or camera.intrinsics
+    if frame.depth_m.shape != intrinsics.shape:
+        raise ScenarioError(
+            f"{w}: {path}: the depth image is {frame.depth_m.shape[0]}x{frame.depth_m.shape[1]} (HxW) "
+            f"but the camera is {intrinsics.height}x{intrinsics.width} and the file has no intrinsics; "
+            "store fx, fy, cx, cy in the file or set [camera] width and height"
+        )
+    scene = DepthScene(path, frame.depth_m, intrinsics, T_base_flange @ T_flange_cam, frame.q)
+    try:
+        scene.mesh  # noqa: B018 (build it now: bad input fails at parse time)
+    except TwinError as exc:
+        raise ScenarioError(f"{w}: {path}: {exc}") from exc
+    return scene
 
 
 def _camera(t: Mapping[str, Any]) -> CameraMount:
@@ -422,6 +482,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
     seed = data.get("seed", 0)
     if not isinstance(seed, int):
         raise ScenarioError("seed: expected an integer")
+    camera = _camera(_table(data, "camera", ""))
+    folder = Path(source).parent if not source.startswith("<") else Path.cwd()
     return Scenario(
         target_q=target_q,
         initial=tuple(initial),
@@ -429,8 +491,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         seed=seed,
         controller=_controller(_table(data, "controller", "")),
         run=_run(_table(data, "run", "")),
-        scene=_scene(_table(data, "scene", "")),
-        camera=_camera(_table(data, "camera", "")),
+        scene=_scene(_table(data, "scene", ""), camera, folder),
+        camera=camera,
         plant=_plant(_table(data, "plant", "")),
         model=_model(_table(data, "model", "")),
         transport=_transport(_table(data, "transport", "")),

@@ -21,11 +21,14 @@ import numpy as np
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.lie import SE3
 from geoservo.robot.model import DEFAULT_ARMATURE, default_urdf_path
+from geoservo.sim.twin import DepthScene, add_twin, view_fraction
 
 _FALSE = mujoco.mjtLimited.mjLIMITED_FALSE
 FEATURE_BODY = "feature"
 CAMERA_NAME = "eye_in_hand"
 FLANGE_BODY = "link6"
+#: A twin counts as in view when at least this fraction of its vertices is.
+TWIN_MIN_IN_VIEW = 0.5
 
 #: Rotation from the optical frame (z forward, y down) to MuJoCo's camera frame
 #: (looks along -z, y up): a half turn about x.
@@ -101,6 +104,9 @@ class SceneSettings:
             ``plate_distance`` ahead of the camera at the target, facing it.
         feature_offset: rigid transform ``D`` applied after teaching:
             ``T_base_feature <- D T_base_feature``.
+        from_depth: a recorded depth frame whose twin (:mod:`geoservo.sim.twin`) replaces
+            the plate and the wall; the feature frame is then the recording camera's
+            optical frame, fixed in the base frame by the recording.
     """
 
     plate_size: float = 0.24
@@ -111,6 +117,7 @@ class SceneSettings:
     backing_size: float = 2.0
     feature_pose: SE3 | None = None
     feature_offset: SE3 = field(default_factory=SE3.identity)
+    from_depth: DepthScene | None = None
 
     def __post_init__(self) -> None:
         if not 0 < self.hole_size < self.plate_size:
@@ -123,7 +130,9 @@ class SceneSettings:
                 raise ValueError(f"scene.{name} must be positive, got {getattr(self, name)}")
 
     def feature_pose_for(self, T_base_cam_target: SE3) -> SE3:
-        """``T_base_feature`` as taught: explicit, or ahead of the target camera."""
+        """``T_base_feature`` as taught: the recording camera (twin), explicit, or ahead of the target."""
+        if self.from_depth is not None:
+            return self.from_depth.T_base_cam
         if self.feature_pose is not None:
             return self.feature_pose
         return T_base_cam_target @ SE3.from_rt(np.eye(3), [0.0, 0.0, self.plate_distance])
@@ -137,6 +146,13 @@ class SceneSettings:
 
 def _add_feature(spec: mujoco.MjSpec, scene: SceneSettings) -> None:
     body = spec.worldbody.add_body(name=FEATURE_BODY, mocap=True)
+    if scene.from_depth is not None:
+        T = scene.from_depth.T_base_cam
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, T.rotation.reshape(-1))
+        body.pos, body.quat = T.translation.tolist(), quat.tolist()
+        add_twin(spec, body, scene.from_depth.mesh)
+        return
     a, b, t = scene.plate_size / 2, scene.hole_size / 2, scene.plate_thickness / 2
     w = (a - b) / 2  # half-width of each frame bar
     rgba = [0.75, 0.55, 0.3, 1.0]
@@ -240,8 +256,12 @@ def feature_in_view(
     """Whether the whole plate is in view, and the fraction of its corners in view.
 
     A corner is in view when it lies in front of the camera within range and
-    projects inside the image.
+    projects inside the image. For a twin (``scene.from_depth``) the fraction is
+    that of the mesh vertices, and "in view" means at least :data:`TWIN_MIN_IN_VIEW` of them.
     """
+    if scene.from_depth is not None:
+        frac = view_fraction(T_base_cam, T_base_feature, scene.from_depth.mesh, intrinsics)
+        return frac >= TWIN_MIN_IN_VIEW, frac
     corners = T_base_feature.apply(scene.plate_corners())
     in_cam = T_base_cam.inverse().apply(corners)
     z = in_cam[:, 2]
