@@ -5,6 +5,9 @@
   (the authors' approach) as the peer;
 * one simulator control period (servo step incl. MuJoCo RK4 physics);
 * one 640x480 depth render (MuJoCo EGL) and one camera-rate frame of the loop;
+* the compute of one hybrid step on a camera frame (image estimate + law), on the
+  paper scene and on the twin of the real target frame (``[scene] from_depth``,
+  skipped where ``../shared/reference`` is absent);
 * the transport solvers against POT, when ``geoservo.transport.bench`` is present.
 """
 
@@ -13,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -145,32 +149,44 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
     return rows
 
 
-def _image_term_rows(
-    sim: Any, scenario: Any, model: Any, target: Any, law: Any, repeats: int
-) -> list[dict[str, Any]]:
-    """One full hybrid + every_frame step on a camera frame, and the cold (init) solve."""
+def _hybrid_frames(sim: Any, scenario: Any, model: Any) -> tuple[Any, Any, list[np.ndarray]]:
+    """Teach ``scenario`` in hybrid mode, then render 24 frames of a smooth feature motion.
+
+    The motion (1 cm, 1.2 deg over 24 frames at 30 Hz) is what consecutive camera
+    frames of the servo look like: each solve is warm-started from the previous one.
+    Returns the hybrid scenario, the teaching and the frames (m).
+    """
     from dataclasses import replace
 
-    from geoservo.control.servo_law import LawState
-    from geoservo.experiment import build_image_term, teach
+    from geoservo.experiment import teach
     from geoservo.lie import SE3
-    from geoservo.robot.model import compute_terms
 
     hybrid = replace(scenario, controller=replace(scenario.controller, mode="hybrid"))
     taught = teach(sim, hybrid, model)
-    # consecutive camera frames of a smooth relative motion (1 cm, 1.2 deg over 24 frames at
-    # 30 Hz), as the servo sees them: each solve is warm-started from the previous frame
     D = SE3.from_xyz_rpy([0.008, -0.005, 0.004], [0.0, 0.01, 0.02])
     n_frames = 24
     frames = []
     for i in range(n_frames):
         sim.set_feature_pose(SE3.exp(D.log() * (i + 1) / n_frames) @ taught.T_base_feature)
         frames.append(sim.render_depth())
-    intr = scenario.camera.intrinsics
+    sim.set_feature_pose(taught.T_base_feature)
+    return hybrid, taught, frames
+
+
+def _camera_compute_ms(
+    hybrid: Any, taught: Any, frames: list[np.ndarray], model: Any, target: Any, law: Any, repeats: int
+) -> float:
+    """Median compute (ms) of one hybrid every_frame step on a camera frame: image estimate + law."""
+    from geoservo.control.servo_law import LawState
+    from geoservo.experiment import build_image_term
+    from geoservo.robot.model import compute_terms
+
+    intr = hybrid.camera.intrinsics
     data = model.create_data()
     term = build_image_term(hybrid, taught.depth, taught.T_base_flange)
     assert term is not None
-    q = np.asarray(scenario.target_q)
+    q = np.asarray(hybrid.target_q)
+    n_frames = len(frames)
     counter = [0]
 
     def camera_step() -> None:
@@ -181,8 +197,29 @@ def _image_term_rows(
         term.on_frame(frame, intr, terms.T_base_flange)
         law.step(terms, target, LawState(), term.wrench(terms, law.gains))
 
-    n = max(2 * n_frames, repeats // 4)
-    ours = _median_ms(camera_step, n)
+    return _median_ms(camera_step, max(2 * n_frames, repeats // 4))
+
+
+def reference_frame() -> Path | None:
+    """``../shared/reference/target_square_hole.npz`` beside the working folder or the source tree."""
+    here = Path(__file__).resolve()
+    for root in (Path.cwd(), *here.parents[2:3]):
+        candidate = root.parent / "shared" / "reference" / "target_square_hole.npz"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _image_term_rows(
+    sim: Any, scenario: Any, model: Any, target: Any, law: Any, repeats: int
+) -> list[dict[str, Any]]:
+    """The hybrid step on a camera frame (paper scene and twin) and the cold (init) solve."""
+    from geoservo.experiment import build_image_term
+
+    hybrid, taught, frames = _hybrid_frames(sim, scenario, model)
+    ours = _camera_compute_ms(hybrid, taught, frames, model, target, law, repeats)
+    intr = hybrid.camera.intrinsics
+    n = max(2 * len(frames), repeats // 4)
     cold_iters: list[int] = []
 
     def cold() -> None:
@@ -200,6 +237,7 @@ def _image_term_rows(
             "peer_median_ms": 300.0,
             "ratio": 300.0 / ours,
         },
+        _twin_row(scenario, model, law, repeats),
         {
             "name": "initial OT solve (mode init: cold, incl. calibration)",
             "median_ms": cold_ms,
@@ -211,9 +249,46 @@ def _image_term_rows(
     ]
 
 
+def _twin_row(scenario: Any, model: Any, law: Any, repeats: int) -> dict[str, Any]:
+    """The same hybrid step on the twin of the real target frame (skipped without the data)."""
+    from dataclasses import replace
+
+    from geoservo.robot.model import forward_kinematics
+    from geoservo.scenario import depth_scene
+    from geoservo.sim.simulator import Simulator
+
+    name = "hybrid control step on a camera frame, twin of the real target"
+    path = reference_frame()
+    if path is None:
+        log.warning("bench: ../shared/reference/target_square_hole.npz not found; twin row skipped")
+        return {"name": name, "skipped": "reference data not found (../shared/reference)"}
+    twin = depth_scene(str(path), scenario.camera, Path.cwd())
+    assert twin.q is not None
+    s = replace(
+        scenario, target_q=tuple(float(x) for x in twin.q), scene=replace(scenario.scene, from_depth=twin)
+    )
+    target = forward_kinematics(model, model.create_data(), twin.q)
+    sim = Simulator(s.plant, s.camera, s.scene)
+    try:
+        hybrid, taught, frames = _hybrid_frames(sim, s, model)
+        ours = _camera_compute_ms(hybrid, taught, frames, model, target, law, repeats)
+    finally:
+        sim.close()
+    return {
+        "name": name,
+        "median_ms": ours,
+        "peer": "the paper's loop (300 ms, quoted)",
+        "peer_median_ms": 300.0,
+        "ratio": 300.0 / ours,
+    }
+
+
 def format_bench(rows: list[dict[str, Any]]) -> str:
     lines = [f"{'benchmark':<62} {'median ms':>10} {'peer ms':>10} {'peer/ours':>9}  peer"]
     for r in rows:
+        if "skipped" in r:
+            lines.append(f"{r['name']:<62} {'-':>10} {'-':>10} {'-':>9}  skipped: {r['skipped']}")
+            continue
         lines.append(
             f"{r['name']:<62} {r['median_ms']:>10.3f} {r.get('peer_median_ms', float('nan')):>10.3f} "
             f"{r.get('ratio', float('nan')):>9.2f}  {r.get('peer', '')}"

@@ -17,6 +17,12 @@ import numpy as np
 from geoservo.servo import RunLog
 
 
+def _median(run: RunLog, key: str) -> float:
+    """Median of a per-frame row (NaN if the run has none)."""
+    values = np.asarray(run.rows.get(key, [np.nan]), dtype=float)
+    return float(np.median(values))
+
+
 def run_summary(run: RunLog) -> dict[str, Any]:
     """The ``summary.json`` entry of one run.
 
@@ -34,6 +40,8 @@ def run_summary(run: RunLog) -> dict[str, Any]:
         "final_geodesic": run.last("geodesic"),
         "loop_ms_median": float(np.median(loop)),
         "loop_ms_p95": float(np.percentile(loop, 95)),
+        "read_ms_median": _median(run, "read_ms"),
+        "compute_ms_median": _median(run, "compute_ms"),
         "saturated_servo_steps": int(run.saturated_steps),
         "min_sigma_J_b": float(np.min(np.asarray(run.rows.get("sigma_min", [np.nan])))),
     }

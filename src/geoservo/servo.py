@@ -4,7 +4,9 @@ Two clocks (SPEC 4b): the pose law runs on joint state at the servo rate;
 depth frames (and, with the image term, the OT update) come at the camera
 rate. On each camera frame the loop records one row of the trajectory; the
 loop time of a row is the wall time of reading the depth frame, updating the
-image term and computing the command (what the paper reports as 300 ms).
+image term and computing the command (what the paper reports as 300 ms),
+recorded with its two parts: reading (or rendering) the depth frame, and the
+compute (arm terms, image estimate and law).
 The loop stops when the paper's distance and the plain errors are all below
 their tolerances (Algorithm 1), or at ``max_time``.
 """
@@ -167,6 +169,7 @@ def run_servo(
             wall0 = time.perf_counter()
             if on_camera:
                 last_frame = camera.read_depth()
+            wall_read = time.perf_counter()
             js = arm.read_joint_state()
             terms = compute_terms(model, data, js.q, js.qd)
             info = None
@@ -177,7 +180,8 @@ def run_servo(
                 u_dc = image_term.wrench(terms, law.gains)
             cmd, law_state = law.step(terms, target, law_state, u_dc)
             if on_camera:
-                loop_ms = 1e3 * (time.perf_counter() - wall0)
+                wall_end = time.perf_counter()
+                loop_ms = 1e3 * (wall_end - wall0)
                 dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
                 run.append(
                     t=now - t0,
@@ -197,6 +201,8 @@ def run_servo(
                     kinetic=terms.kinetic_energy,
                     sigma_min=terms.sigma_min,
                     loop_ms=loop_ms,
+                    read_ms=1e3 * (wall_read - wall0),
+                    compute_ms=1e3 * (wall_end - wall_read),
                 )
                 remaining = None
                 if image_term is not None:
