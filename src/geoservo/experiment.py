@@ -82,7 +82,11 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
 
 
 def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) -> ImageTerm | None:
-    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``."""
+    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``.
+
+    The estimator's bias on the taught image itself is measured here and removed
+    from every later estimate (:meth:`ImageTerm.calibrate`), for ``run`` and ``servo`` alike.
+    """
     c = scenario.controller
     if c.mode == "pose":
         return None
@@ -100,7 +104,9 @@ def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) 
         trust_rotation=float(np.radians(c.trust_rotation_deg)),
         image=image,
     )
-    return ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
+    term = ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
+    term.calibrate(target_depth, scenario.camera.intrinsics)
+    return term
 
 
 def validate(scenario: Scenario, model: ArmModel) -> None:
