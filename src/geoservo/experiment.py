@@ -82,11 +82,7 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
 
 
 def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) -> ImageTerm | None:
-    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``.
-
-    The estimator's bias on the taught image itself is measured here and removed
-    from every later estimate (:meth:`ImageTerm.calibrate`), for ``run`` and ``servo`` alike.
-    """
+    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``."""
     c = scenario.controller
     if c.mode == "pose":
         return None
@@ -104,9 +100,7 @@ def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) 
         trust_rotation=float(np.radians(c.trust_rotation_deg)),
         image=image,
     )
-    term = ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
-    term.calibrate(target_depth, scenario.camera.intrinsics)
-    return term
+    return ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
 
 
 def validate(scenario: Scenario, model: ArmModel) -> None:
