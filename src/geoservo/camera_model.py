@@ -144,6 +144,14 @@ def back_project(
     return np.stack([x, y, z], axis=-1), valid
 
 
+def back_project_pixels(
+    rows: FloatArray, cols: FloatArray, z: FloatArray, intrinsics: CameraIntrinsics
+) -> FloatArray:
+    """(N, 3) camera-frame points of fractional pixels ``(rows, cols)`` (= ``(v, u)``) at depths ``z`` (m)."""
+    i = intrinsics
+    return np.stack([(cols - i.cx) / i.fx * z, (rows - i.cy) / i.fy * z, z], axis=1)
+
+
 def project(points_cam: FloatArray, intrinsics: CameraIntrinsics) -> FloatArray:
     """Project camera-frame points (N, 3) to pixels (N, 2) as (u, v)."""
     p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)

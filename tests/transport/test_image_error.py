@@ -168,8 +168,12 @@ def test_one_solve_removes_most_of_a_known_camera_motion(scene: Scene, kind: Mea
 
 
 def test_points_fit_alone_misses_rotation_about_the_optical_axis(scene: Scene) -> None:
-    """Why the default fit is 'edges': the OT map is curl-free (see image_error.edge_fit)."""
-    settings = ImageTermSettings(fit="points")
+    """Why the default fit is 'edges': one OT map is curl-free (see image_error.joint_fit).
+
+    One re-solve (``refinements=1``): the point fit of a single map sees little of a turn
+    about the optical axis; the co-visible re-solves iterate it away, but slowly.
+    """
+    settings = ImageTermSettings(fit="points", refinements=1)
     target = prepare_target(scene.target, scene.intr, settings)
     name = "z+2cm, rz+3deg"
     err = estimate_image_error(scene.frame(name), scene.intr, target, settings)
@@ -205,7 +209,8 @@ def test_solver_out_of_iterations_is_flagged_not_raised(scene: Scene, kind: Meas
     err = estimate_image_error(scene.frame("x+2cm, ry-3deg"), scene.intr, target, settings)
     assert err.converged is False
     assert np.all(np.isfinite(err.F.matrix))
-    assert err.iterations == 1
+    # one capped sweep per co-visible re-solve
+    assert err.iterations == settings.refinements == err.refinements
 
 
 def test_frame_without_the_feature_is_a_clear_error(scene: Scene) -> None:

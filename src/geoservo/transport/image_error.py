@@ -1,35 +1,38 @@
 """The image error: depth maps -> measures -> unbalanced OT -> the rigid camera motion ``F``.
 
-Pipeline (SPEC.md rows "eq. (dirac-measures)", "eq. (unbalanced-wasserstein)", "transport
-map T*"):
+Pipeline (docs/equations rows "eq. (dirac-measures)", "eq. (unbalanced-wasserstein)",
+"transport map T*"):
 
 1. the current and the taught depth images become measures ``mu = sum_i a_i delta_{x_i}``,
    ``nu = sum_j b_j delta_{y_j}`` inside the region of interest of the target
-   (:mod:`geoservo.transport.measure`); both are divided by the target's total mass, so the
-   target has mass 1 and the current frame keeps its relative mass;
+   (:mod:`geoservo.transport.measure`); both are divided by the target's total mass;
 2. entropic unbalanced OT (paper eq. (unbalanced-wasserstein))::
 
        P* = argmin_P <P, C> + epsilon KL(P | a b^T) + tau (KL(P 1 | a) + KL(P^T 1 | b))
 
    ``C_ij = |x_i - y_j|^2``: on the pixel grid (``grid``: cell indices times
-   ``spacing = 1 / cols``, so costs are O(1); :func:`geoservo.transport.grid.sinkhorn_grid`)
-   or between camera-frame 3-D points (``cloud``, metres;
-   :func:`geoservo.transport.cloud.sinkhorn`);
+   ``spacing = 1 / cols``; :func:`geoservo.transport.grid.sinkhorn_grid`) or between
+   camera-frame 3-D points (``cloud``, metres; :func:`geoservo.transport.cloud.sinkhorn`);
 3. the barycentric projection of the plan, ``T(x_i) = sum_j P_ij y_j / sum_j P_ij`` (the
-   transport map ``T*``), with row masses ``P 1``;
-4. the rigid motion that best realises it, by weighted Procrustes
-   (:func:`geoservo.transport.rigid.weighted_procrustes`)::
+   transport map ``T*``), minus the target's own entropic blur (the barycentric map of the
+   target transported to itself, measured once in :func:`prepare_target`);
+4. the rigid motion that best realises it (:func:`joint_fit`): Gauss-Newton on SE(3) over
+   the normal displacement at the target's edges (what a squared-distance OT map
+   determines: it is curl-free, so it cannot show the tangential part of a turn) and the
+   dense depth residual ``z*(pi(F x)) - (F x)_z`` against the taught depth map.
 
-       F = argmin_{(R, t)} sum_i (P 1)_i |T(x_i) - (R x_i + t)|^2
-
-   For ``cloud`` the pairs are the 3-D points and their barycentric images. For ``grid``
-   each source cell is back-projected with its own depth and its barycentric image (a
-   fractional cell) with the TARGET depth there (bilinear over the target's valid cells);
-5. the edge fit (:func:`edge_fit`, default ``fit="edges"``): Gauss-Newton from the
-   Procrustes ``F`` on the residual components the transport map does determine, the
-   normal displacement at the target's edges and the depth. The map of a squared-distance
-   plan is curl-free, so the point fit alone sees only ~15 % of a turn about the optical
-   axis of the square plate; the edge fit sees ~90-95 %.
+**Partial overlap** (a real surface that fills the view, is cut by the image border and by
+the depth band, and changes what is visible as the camera moves): steps 1-4 run as a
+co-visible re-solve (:func:`estimate_image_error`, ``refinements``): with the current
+estimate ``F_k`` the current measure is carried into the target frame (``F_k x``), both
+measures keep only what both views can see under ``F_k`` (inside both images by
+``covisible_margin`` cells, inside the depth band in both frames), the OT is solved again
+(warm-started) and the residual motion ``dF`` is fitted; ``F_{k+1} = B^-1 dF F_k``, with
+``B`` the estimator's own answer on the taught image (measured once at teaching, so the
+taught image gives exactly the identity). Parts of the scene that only one view sees then
+carry no mass instead of being transported to the wrong place, which is what biased a
+single solve on real scenes. In the closed loop the held estimate is the prior of the next
+frame, so one re-solve per camera frame iterates the same fixed point across frames.
 
 ``F`` maps CURRENT camera-frame points to TARGET camera-frame points: if the camera sits at
 ``T_base_cam = T_base_cam* Delta`` then ``x* = Delta x`` and ``F`` estimates ``Delta``, so the
@@ -38,37 +41,13 @@ image again: ``T_base_cam* ~= T_base_cam F^-1``. In the flange frame, with the h
 transform ``X = T_flange_cam``, the flange target is ``g F_flange`` with
 ``F_flange = X F^-1 X^-1`` (:func:`flange_correction`).
 
-Measured on the simulated reference scene (plate 0.30 m ahead at the target, wall 0.5 m
-behind it; default settings; one solve; percent of the error removed by moving the camera
-by ``F^-1``, translation / rotation)::
-
-    camera motion           grid          cloud
-    x +2 cm, ry -3 deg      99.4 / 99.9   98.6 / 99.8
-    x +2 cm, ry +3 deg      99.4 / 99.7   98.4 / 99.8
-    y -2 cm, rx +3 deg      99.4 / 99.7   98.4 / 99.8
-    z +2 cm, rz +3 deg      99.9 / 94.1   99.9 / 93.0
-    z -2 cm, rz -3 deg      99.9 / 95.0  100.0 / 93.0
-    2 cm, 3 deg diagonal    98.9 / 98.4   99.0 / 97.7
-
-with RealSense-like noise (:func:`~geoservo.transport.measure.add_sensor_noise`, 1 mm at
-1 m, 1 % dropout) within 1 point of these. Parameter sweep (same motions, worst case over
-them): grid epsilon 1e-4 .. 1e-3 all >= 98 / 89 at tau = 1; tau = 0.1 drops translation to
-~80 % (mass is destroyed rather than moved), tau = 10 is like tau = 1 but slower; cloud
-epsilon 1e-5 .. 1e-4 m^2 all >= 98 / 89, the larger epsilon fastest and best. Whole image
-instead of the ROI band (wall included): the correction makes the translation error up to
-9 times WORSE.
-
-The numbers above are at 60 x 80. The default working resolution is 30 x 40 with
-``tol = 1e-3``, chosen by measurement for camera rate: one warm-started frame of the
-hybrid law takes ~9 ms instead of ~28 ms, and one solve still removes >= 96 % of the
-translation and >= 76 % of the rotation of every motion above (worst: a 3 deg turn about
-the optical axis combined with 2 cm along it); iterated every frame in the closed loop the
-final alignment is within 0.7 mm and 0.05 deg of a displaced feature (measured on the
-disturbance scenario). Defaults: :data:`DEFAULT_EPSILON`, :data:`DEFAULT_TAU`.
+The README's "image term" section has the measured one-solve contraction tables (paper
+scene and real RealSense frame) and the table that chose this method.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -77,12 +56,13 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from geoservo.camera_model import CameraIntrinsics
+from geoservo.camera_model import CameraIntrinsics, back_project_pixels, project
 from geoservo.lie import SE3
 from geoservo.transport.cloud import sinkhorn
 from geoservo.transport.grid import sinkhorn_grid
 from geoservo.transport.measure import (
     DepthMeasure,
+    EmptyMeasureError,
     MeasureSettings,
     auto_roi_band,
     depth_in_metres,
@@ -113,12 +93,18 @@ class ImageTermSettings:
             (grid: cost units ``(cell / cols)^2``; cloud: m^2).
         tau: KL marginal relaxation; None = :data:`DEFAULT_TAU` of the kind.
         tol: solver tolerance on the marginal error (log-ratio).
-        max_iter: solver iteration cap (running out gives ``converged=False``).
-        fit: ``"edges"`` (default: Procrustes, then :func:`edge_fit` on edge normals and
-            depth) or ``"points"`` (weighted Procrustes of the whole map only; misses most
-            of a turn about the optical axis, see :func:`edge_fit`).
+        max_iter: solver iteration cap per solve (running out gives ``converged=False``).
+        fit: ``"edges"`` (default: :func:`joint_fit`, edge normals + dense depth) or
+            ``"points"`` (weighted Procrustes of the whole map only; misses most of a turn
+            about the optical axis).
         edge_sigma: Gaussian smoothing (cells) of the target mass whose gradient gives the
             edge normals and strengths.
+        refinements: co-visible re-solves of one estimate without a prior (module docstring).
+        prior_refinements: re-solves when a prior estimate is given (the closed loop: the
+            held estimate of the previous frame).
+        covisible_margin: cells kept clear of both image borders in the co-visible region.
+        band_softness: (m) width of the soft edge of the depth band in the other frame.
+        depth_weight: weight of the dense depth residuals against the edge residuals.
     """
 
     measure: MeasureSettings = field(default_factory=MeasureSettings)
@@ -128,12 +114,27 @@ class ImageTermSettings:
     max_iter: int = 1000
     fit: Literal["edges", "points"] = "edges"
     edge_sigma: float = 1.0
+    refinements: int = 8
+    prior_refinements: int = 1
+    covisible_margin: float = 1.0
+    band_softness: float = 0.02
+    depth_weight: float = 100.0
 
     def __post_init__(self) -> None:
         if self.fit not in ("edges", "points"):
             raise ValueError(f"fit must be 'edges' or 'points', got {self.fit!r}")
         if not self.edge_sigma > 0:
             raise ValueError(f"edge_sigma must be > 0 cells, got {self.edge_sigma}")
+        for name in ("refinements", "prior_refinements"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"transport.{name} must be an integer >= 1, got {v!r}")
+        if not (np.isfinite(self.covisible_margin) and self.covisible_margin >= 0):
+            raise ValueError(f"transport.covisible_margin must be >= 0 cells, got {self.covisible_margin}")
+        if not self.band_softness > 0:
+            raise ValueError(f"transport.band_softness must be > 0 m, got {self.band_softness}")
+        if not self.depth_weight >= 0:
+            raise ValueError(f"transport.depth_weight must be >= 0, got {self.depth_weight}")
 
     @property
     def kind(self) -> str:
@@ -167,9 +168,14 @@ class TargetMeasure:
             for the valid-weighted bilinear interpolation of the target depth.
         depth_filled: (H, W) target cell depth with empty cells filled by the nearest
             valid one (the fallback of the interpolation).
+        depth_rows, depth_cols: (H, W) gradient of ``depth_filled`` along rows and columns
+            (m per cell), for the dense depth residual.
         edge_rows, edge_cols: (H, W) gradient of the Gaussian-smoothed (``edge_sigma``
-            cells) normalised target mass along rows and columns: the edge normals and
-            strengths used by the ``"edges"`` fit.
+            cells, image border continued) normalised target mass: edge normals and strengths.
+        blur: the target's own entropic blur, the barycentric map of the target transported
+            to itself minus the identity: grid (2, H, W) row and column displacement
+            (cells); cloud (m, 3) displacement of each target point (m).
+        bias_inverse: ``B^-1``, the inverse of the estimator's answer on the taught image.
     """
 
     intrinsics: CameraIntrinsics
@@ -179,8 +185,12 @@ class TargetMeasure:
     depth_valid_sum: FloatArray = field(repr=False)
     valid_weight: FloatArray = field(repr=False)
     depth_filled: FloatArray = field(repr=False)
+    depth_rows: FloatArray = field(repr=False)
+    depth_cols: FloatArray = field(repr=False)
     edge_rows: FloatArray = field(repr=False)
     edge_cols: FloatArray = field(repr=False)
+    blur: FloatArray = field(repr=False)
+    bias_inverse: SE3 = field(default_factory=SE3.identity)
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -194,21 +204,22 @@ class ImageError:
     Attributes:
         F: rigid motion mapping current camera-frame points to target camera-frame points;
             the camera should move by ``F^-1`` (current camera frame).
-        cost: the unbalanced OT objective (normalised masses).
-        iterations: solver sweeps.
-        marginal_error: solver's marginal error at exit.
-        converged: solver reached its tolerance.
+        cost: the unbalanced OT objective of the last re-solve (normalised masses).
+        iterations: solver sweeps, summed over the re-solves.
+        marginal_error: solver's marginal error at exit of the last re-solve.
+        converged: every re-solve reached its tolerance.
         potentials: warm start for the next frame (pass as ``init``): grid ``(f, g)``
             (H, W) each; cloud ``(f, g)`` with ``f`` as an (H, W) cell image and ``g`` (m,)
             on the target points.
-        source_mass, target_mass: total masses of the two measures as solved (normalised:
-            the target's is 1).
-        solve_ms: wall time of the whole estimate (measure, OT, map, Procrustes), ms.
+        source_mass, target_mass: total masses of the two measures of the last re-solve
+            (normalised: the whole target's is 1).
+        solve_ms: wall time of the whole estimate (measures, OT, maps, fits), ms.
         kind: the measure kind used.
+        refinements: co-visible re-solves made.
         source_cells: (n, 2) (row, col) working-grid cells of the current measure's points.
-        image_cells: (n, 2) fractional (row, col) of their barycentric images ``T(x_i)``
-            (cloud: projected through the working-grid intrinsics).
-        map_weights: (n,) the plan's row masses ``(P 1)_i`` (the fit's weights).
+        image_cells: (n, 2) fractional target (row, col) of their barycentric images ``T(x_i)``
+            in the last re-solve (NaN where a cell was outside the co-visible region).
+        map_weights: (n,) the fit's weights of those pairs (0 outside the co-visible region).
     """
 
     F: SE3
@@ -221,6 +232,7 @@ class ImageError:
     target_mass: float
     solve_ms: float
     kind: str = "grid"
+    refinements: int = 1
     source_cells: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     image_cells: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     map_weights: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
@@ -240,7 +252,11 @@ def prepare_target(
     intrinsics: CameraIntrinsics,
     settings: ImageTermSettings | None = None,
 ) -> TargetMeasure:
-    """Precompute the ROI band, the target measure and the interpolation tables.
+    """Precompute the ROI band, the target measure, its blur, interpolation tables and bias.
+
+    The bias ``B`` is the estimator's answer on the taught image itself (one co-visible
+    re-solve at the identity); it is removed from every later estimate, so the taught image
+    gives the identity exactly.
 
     Args:
         depth_m: (H, W) taught target depth, float metres or uint16 z16 millimetres.
@@ -251,6 +267,8 @@ def prepare_target(
         ValueError: bad image; EmptyMeasureError (a ValueError) if the target has no mass in
             its region of interest.
     """
+    from scipy.ndimage import gaussian_filter
+
     s = settings or ImageTermSettings()
     d = depth_in_metres(depth_m, intrinsics)
     ms = s.measure
@@ -258,21 +276,47 @@ def prepare_target(
     meas = depth_measure(d, intrinsics, ms, band)
     valid = meas.mass > 0
     w = valid.astype(np.float64)
-    from scipy.ndimage import gaussian_filter
-
-    smooth = gaussian_filter(meas.mass / meas.total_mass, s.edge_sigma, mode="constant")
+    k = 1.0 / meas.total_mass
+    smooth = gaussian_filter(meas.mass * k, s.edge_sigma, mode="nearest")
     g_rows, g_cols = np.gradient(smooth)
-    return TargetMeasure(
+    filled = _nearest_fill(meas.depth, valid)
+    d_rows, d_cols = np.gradient(filled)
+    if s.kind == "grid":
+        rows, cols = meas.mass.shape
+        res = sinkhorn_grid(
+            meas.mass * k, meas.mass * k, epsilon=s.eps, tau=s.tau_value, spacing=1.0 / cols,
+            tol=s.tol, max_iter=s.max_iter,
+        )  # fmt: skip
+        T_row, T_col, _ = res.barycentric_map()
+        blur = np.stack([
+            np.where(valid, T_row - np.arange(rows)[:, None], 0.0),
+            np.where(valid, T_col - np.arange(cols)[None, :], 0.0),
+        ])  # fmt: skip
+    else:
+        cres = sinkhorn(
+            meas.points, meas.weights * k, meas.points, meas.weights * k, epsilon=s.eps,
+            tau=s.tau_value, tol=s.tol, max_iter=s.max_iter,
+        )  # fmt: skip
+        T, _ = cres.barycentric_map()
+        blur = T - meas.points
+    target = TargetMeasure(
         intrinsics=intrinsics,
         band=band,
         measure=meas,
-        mass_scale=1.0 / meas.total_mass,
+        mass_scale=k,
         depth_valid_sum=meas.depth * w,
         valid_weight=w,
-        depth_filled=_nearest_fill(meas.depth, valid),
+        depth_filled=filled,
+        depth_rows=np.asarray(d_rows, dtype=np.float64),
+        depth_cols=np.asarray(d_cols, dtype=np.float64),
         edge_rows=np.asarray(g_rows, dtype=np.float64),
         edge_cols=np.asarray(g_cols, dtype=np.float64),
+        blur=np.asarray(blur, dtype=np.float64),
     )
+    bias = _refine(meas, target, s, SE3.identity(), 1, None).F
+    if not np.all(np.isfinite(bias.matrix)):
+        bias = SE3.identity()
+    return dataclasses.replace(target, bias_inverse=bias.inverse())
 
 
 def _bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:
@@ -294,6 +338,23 @@ def _bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:
     )
 
 
+def _splat(r: FloatArray, c: FloatArray, w: FloatArray, shape: tuple[int, int]) -> FloatArray:
+    """Masses ``w`` at fractional cells ``(r, c)`` spread bilinearly onto an ``shape`` grid."""
+    H, W = shape
+    out = np.zeros(H * W)
+    r = np.clip(r, 0.0, H - 1.0)
+    c = np.clip(c, 0.0, W - 1.0)
+    r0 = np.minimum(np.floor(r).astype(np.intp), H - 2)
+    c0 = np.minimum(np.floor(c).astype(np.intp), W - 2)
+    fr = r - r0
+    fc = c - c0
+    for dr, dc, wt in (
+        (0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc),
+    ):  # fmt: skip
+        out += np.bincount((r0 + dr) * W + c0 + dc, weights=w * wt, minlength=H * W)
+    return out.reshape(H, W)
+
+
 def target_depth_at(target: TargetMeasure, rows: FloatArray, cols: FloatArray) -> FloatArray:
     """Target depth at fractional cells: bilinear over the valid cells, nearest otherwise."""
     num = _bilinear(target.depth_valid_sum, rows, cols)
@@ -303,107 +364,312 @@ def target_depth_at(target: TargetMeasure, rows: FloatArray, cols: FloatArray) -
         return np.where(den > 1e-6, num / np.maximum(den, 1e-300), near)
 
 
-def _back_project(intr: CameraIntrinsics, rows: FloatArray, cols: FloatArray, z: FloatArray) -> FloatArray:
-    return np.stack([(cols - intr.cx) / intr.fx * z, (rows - intr.cy) / intr.fy * z, z], axis=1)
+def _project_cells(intr: CameraIntrinsics, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Fractional (row, col) of camera-frame points (NaN behind the camera)."""
+    uv = project(P, intr)
+    bad = ~(P[:, 2] > 1e-9)
+    uv[bad] = np.nan
+    return uv[:, 1], uv[:, 0]
 
 
-#: Gauss-Newton steps of the edge fit (it starts from the point fit; 2-3 suffice)
-EDGE_FIT_STEPS = 2
+def _inside(r: FloatArray, c: FloatArray, shape: tuple[int, int], margin: float) -> FloatArray:
+    """Fraction of a unit cell at ``(r, c)`` inside the grid shrunk by ``margin`` cells."""
+    H, W = shape
+    with np.errstate(invalid="ignore"):
+        f = np.clip(r + 1.0 - margin, 0, 1) * np.clip(H - margin - r, 0, 1)
+        f = f * np.clip(c + 1.0 - margin, 0, 1) * np.clip(W - margin - c, 0, 1)
+    return np.nan_to_num(f, nan=0.0)
 
 
-def edge_fit(
+def _in_band(z: FloatArray, band: tuple[float, float], soft: float) -> FloatArray:
+    lo, hi = band
+    with np.errstate(invalid="ignore"):
+        f = np.clip((z - lo) / soft + 0.5, 0, 1) * np.clip((hi - z) / soft + 0.5, 0, 1)
+    return np.nan_to_num(f, nan=0.0)
+
+
+def _left_jacobian(P: FloatArray) -> FloatArray:
+    """(n, 3, 6) derivative of ``exp(xi) P`` at ``xi = 0`` (``xi = (v, w)``): ``[I, -[P]x]``."""
+    n = len(P)
+    J = np.zeros((n, 3, 6))
+    J[:, 0, 0] = J[:, 1, 1] = J[:, 2, 2] = 1.0
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    J[:, 0, 4], J[:, 0, 5] = z, -y
+    J[:, 1, 3], J[:, 1, 5] = -z, x
+    J[:, 2, 3], J[:, 2, 4] = y, -x
+    return J
+
+
+#: Gauss-Newton steps of the joint fit per re-solve
+FIT_STEPS = 3
+
+
+def joint_fit(
     X: FloatArray,
     Y: FloatArray,
     w: FloatArray,
     normals: FloatArray,
     strength: FloatArray,
-    F0: SE3,
-    steps: int = EDGE_FIT_STEPS,
+    Xd: FloatArray,
+    wd: FloatArray,
+    target: TargetMeasure,
+    depth_weight: float,
+    steps: int = FIT_STEPS,
 ) -> SE3:
-    """Rigid fit that trusts only what the OT map determines: edge normals and depth.
+    """Rigid motion ``dF`` that trusts only what the OT map and the depth determine.
 
-    The barycentric map of a squared-distance plan is (close to) a Brenier map, the
-    gradient of a convex potential, hence curl-free: between a uniform plate and its copy
-    turned by ``theta`` about the optical axis its displacement is ``grad psi`` with
-    ``Delta psi = 0`` inside and ``d psi / d n = theta (J x) . n`` on the boundary
-    (linearised Monge-Ampere), so only the NORMAL displacement at the edges is the
-    rotation's; the point-to-point Procrustes of the whole map sees about 15 % of such a
-    turn (measured on the reference plate). This fit minimises, by Gauss-Newton on SE(3)
-    from ``F0`` (left perturbations ``F <- exp(xi) F``)::
+    Minimises, by Gauss-Newton on SE(3) from the identity (left perturbations)::
 
-        sum_i w_i ( s_i (n_i . r_i)^2 + (e_z . r_i)^2 ),   r_i = y_i - F x_i
+        sum_i w_i s_i (n_i . (y_i - dF x_i))^2  +  depth_weight sum_k wd_k r_k^2,
+        r_k = z*(pi(dF x_k)) - (dF x_k)_z
 
-    with ``n_i`` the target's in-plane edge normal at ``y_i``, ``s_i`` in [0, 1] its edge
-    strength (gradient of the smoothed target mass, relative to its maximum) and ``e_z``
-    the optical axis (depth residuals, which fix the out-of-plane motion). In-plane
-    tangential components, which the map does not determine, do not enter (point-to-line
-    ICP, Chen & Medioni 1992, applied to the transport map's correspondences).
-    Falls back to ``F0`` if the normal equations are singular or the result not finite.
+    The first sum is point-to-line ICP (Chen & Medioni 1992) on the transport map's pairs
+    ``x_i -> y_i``, with ``n_i`` the target's in-plane edge normal at ``y_i`` and ``s_i`` in
+    [0, 1] its edge strength: the barycentric map of a squared-distance plan is curl-free
+    (close to a Brenier map), so between an edge and its turned copy only the NORMAL
+    displacement is the motion's. The second is the dense depth residual against the taught
+    depth map ``z*`` at the projection ``pi`` of the moved points (the error of dense
+    depth-map servoing, Teulière & Marchand 2014), which fixes the out-of-plane motion
+    (along the optical axis, and turns about the image axes) on surfaces with few edges.
+    Points (m): ``X``, ``Y`` (n, 3), ``Xd`` (k, 3), target camera frame. Returns the identity
+    if the normal equations are singular or the result is not finite.
     """
-    ez = np.zeros_like(normals)
-    ez[:, 2] = 1.0
-    sq_n = np.sqrt(w * strength)[:, None]
-    sq_z = np.sqrt(w)[:, None]
-    F = F0
+    intr = target.measure.intrinsics
+    F = SE3.identity()
+    sq_n = np.sqrt(w * strength)
+    sq_d = np.sqrt(wd * depth_weight)
     for _ in range(steps):
-        Xp = F.apply(X)
-        r = Y - Xp
-        # rows of the linearised residuals: d(n . X') / d(v, w) = (n, X' x n)
-        G = np.concatenate(
-            [
-                sq_n * np.hstack([normals, np.cross(Xp, normals)]),
-                sq_z * np.hstack([ez, np.cross(Xp, ez)]),
-            ]
-        )
-        e = np.concatenate([sq_n[:, 0] * np.einsum("ij,ij->i", normals, r), sq_z[:, 0] * r[:, 2]])
+        P = F.apply(X)
+        Gn = np.einsum("ni,nij->nj", normals, _left_jacobian(P)) * sq_n[:, None]
+        en = np.einsum("ni,ni->n", normals, Y - P) * sq_n
+        Q = F.apply(Xd)
+        z = Q[:, 2]
+        rr, cc = _project_cells(intr, Q)
+        ok = np.isfinite(rr) & np.isfinite(cc)
+        z_t = np.where(ok, target_depth_at(target, np.nan_to_num(rr), np.nan_to_num(cc)), z)
+        g_r = _bilinear(target.depth_rows, np.nan_to_num(rr), np.nan_to_num(cc))
+        g_c = _bilinear(target.depth_cols, np.nan_to_num(rr), np.nan_to_num(cc))
+        zs = np.where(ok, z, 1.0)
+        # d(z*(pi(Q)) - Q_z)/dQ = grad z* . d pi / dQ - e_z
+        row = np.stack(
+            [g_c * intr.fx / zs, g_r * intr.fy / zs,
+             -(g_c * intr.fx * Q[:, 0] + g_r * intr.fy * Q[:, 1]) / zs**2 - 1.0],
+            axis=1,
+        )  # fmt: skip
+        sd = np.where(ok, sq_d, 0.0)
+        Gd = np.einsum("ni,nij->nj", row, _left_jacobian(Q)) * sd[:, None]
+        ed = -(z_t - z) * sd
+        G = np.concatenate([Gn, Gd])
+        e = np.concatenate([en, ed])
         A = G.T @ G
         b = G.T @ e
-        A.flat[::7] += 1e-12 * float(np.trace(A))
+        A.flat[::7] += 1e-9 * float(np.trace(A)) + 1e-15
         try:
             xi = np.linalg.solve(A, b)
         except np.linalg.LinAlgError:
-            return F0
+            return SE3.identity()
         if not np.all(np.isfinite(xi)):
-            return F0
+            return SE3.identity()
         F = SE3.exp(xi) @ F
         if float(np.linalg.norm(xi)) < 1e-10:
             break
-    return F if np.all(np.isfinite(F.matrix)) else F0
+    return F if np.all(np.isfinite(F.matrix)) else SE3.identity()
 
 
-def _fit(
-    X: FloatArray,
-    Y: FloatArray,
-    w: FloatArray,
-    rows: FloatArray,
-    cols: FloatArray,
+@dataclass(frozen=True, eq=False)
+class _Step:
+    """One co-visible re-solve: the map's pairs, the solver's report and its potentials."""
+
+    Y: FloatArray  # (n, 3) target-frame images of the carried current points (NaN: none)
+    image_cells: FloatArray  # (n, 2) their fractional target cells
+    cost: float
+    iterations: int
+    marginal_error: float
+    converged: bool
+    potentials: tuple[FloatArray, FloatArray]
+    source_mass: float
+    target_mass: float
+
+
+def _grid_step(
+    Xp: FloatArray, rr: FloatArray, cc: FloatArray, a: FloatArray, b: FloatArray,
+    target: TargetMeasure, s: ImageTermSettings, init: tuple[FloatArray, FloatArray] | None,
+) -> _Step:  # fmt: skip
+    """Grid kind: carried current masses splatted onto the target grid, separable solver."""
+    shape = target.resolution
+    tgt = target.measure
+    A = _splat(np.nan_to_num(rr), np.nan_to_num(cc), a, shape)
+    B = np.zeros(shape)
+    B[tgt.cells[:, 0], tgt.cells[:, 1]] = b
+    res = sinkhorn_grid(
+        A, B, epsilon=s.eps, tau=s.tau_value, spacing=1.0 / shape[1], tol=s.tol,
+        max_iter=s.max_iter, init=init,
+    )  # fmt: skip
+    T_row, T_col, P1 = res.barycentric_map()
+    has = P1 > 0
+    wts = np.where(has, P1, 0.0)
+    d_r = np.where(has, T_row - np.arange(shape[0])[:, None], 0.0) * wts
+    d_c = np.where(has, T_col - np.arange(shape[1])[None, :], 0.0) * wts
+    r0, c0 = np.nan_to_num(rr), np.nan_to_num(cc)
+    den = _bilinear(wts, r0, c0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tr = r0 + _bilinear(d_r, r0, c0) / den
+        tc = c0 + _bilinear(d_c, r0, c0) / den
+    tr = np.where((den > 0) & (a > 0), tr, np.nan)
+    tc = np.where((den > 0) & (a > 0), tc, np.nan)
+    ok = np.isfinite(tr)
+    tr[ok] -= _bilinear(target.blur[0], tr[ok], tc[ok])
+    tc[ok] -= _bilinear(target.blur[1], tr[ok], tc[ok])
+    z = np.full(len(tr), np.nan)
+    z[ok] = target_depth_at(target, tr[ok], tc[ok])
+    Y = back_project_pixels(tr, tc, z, tgt.intrinsics)
+    return _Step(
+        Y=Y, image_cells=np.stack([tr, tc], axis=1), cost=res.cost, iterations=res.iterations,
+        marginal_error=res.marginal_error, converged=res.converged,
+        potentials=(np.asarray(res.f), np.asarray(res.g)), source_mass=float(A.sum()),
+        target_mass=float(B.sum()),
+    )  # fmt: skip
+
+
+def _cloud_step(
+    Xp: FloatArray, rr: FloatArray, cc: FloatArray, a: FloatArray, b: FloatArray,
+    target: TargetMeasure, s: ImageTermSettings, init: tuple[FloatArray, FloatArray] | None,
+    cur_cells: NDArray[np.intp],
+) -> _Step:  # fmt: skip
+    """Cloud kind: carried current 3-D points against the target points, dense solver."""
+    tgt = target.measure
+    keep_a = a > 0
+    keep_b = b > 0
+    init_c = None
+    if init is not None:
+        f_img, g0 = init
+        f_img = np.asarray(f_img, dtype=np.float64)
+        if f_img.shape != target.resolution:
+            raise ValueError(
+                f"init[0] must be the (H, W) = {target.resolution} cell image of a cloud "
+                f"ImageError.potentials, got shape {f_img.shape}"
+            )
+        g0 = np.asarray(g0, dtype=np.float64)
+        if g0.shape == (len(b),):
+            init_c = (f_img[cur_cells[keep_a, 0], cur_cells[keep_a, 1]], g0[keep_b])
+    cres = sinkhorn(
+        Xp[keep_a], a[keep_a], tgt.points[keep_b], b[keep_b], epsilon=s.eps, tau=s.tau_value,
+        tol=s.tol, max_iter=s.max_iter, init=init_c,
+    )  # fmt: skip
+    T, m = cres.barycentric_map()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        blur = (cres.plan @ target.blur[keep_b]) / m[:, None]
+    blur = np.where(np.isfinite(blur), blur, 0.0)
+    Y = np.full((len(a), 3), np.nan)
+    Y[keep_a] = T - blur
+    tr, tc = _project_cells(tgt.intrinsics, np.nan_to_num(Y, nan=-1.0))
+    tr[~keep_a] = np.nan
+    tc[~keep_a] = np.nan
+    f_img = np.full(target.resolution, float(np.median(cres.f)) if len(cres.f) else 0.0)
+    f_img[cur_cells[keep_a, 0], cur_cells[keep_a, 1]] = cres.f
+    g_full = np.zeros(len(b))
+    g_full[keep_b] = cres.g
+    return _Step(
+        Y=Y, image_cells=np.stack([tr, tc], axis=1), cost=cres.cost, iterations=cres.iterations,
+        marginal_error=cres.marginal_error, converged=cres.converged, potentials=(f_img, g_full),
+        source_mass=float(a.sum()), target_mass=float(b.sum()),
+    )  # fmt: skip
+
+
+def _refine(
+    cur: DepthMeasure,
     target: TargetMeasure,
-    settings: ImageTermSettings,
-) -> SE3 | None:
-    """Point fit (weighted Procrustes), then the edge fit; None if nothing finite is left.
-
-    ``rows``, ``cols``: fractional target cells of the images ``Y`` (where the edge normals
-    are read).
-    """
-    ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1) & np.isfinite(w)
-    ok &= np.isfinite(rows) & np.isfinite(cols)
-    ok &= w > 0
-    if not ok.any():
-        return None
-    X, Y, w, rows, cols = X[ok], Y[ok], w[ok], rows[ok], cols[ok]
-    F = weighted_procrustes(X, Y, w)
-    if not np.all(np.isfinite(F.matrix)):
-        return None
-    if settings.fit == "points":
-        return F
-    gr = _bilinear(target.edge_rows, rows, cols)
-    gc = _bilinear(target.edge_cols, rows, cols)
-    g = np.hypot(gr, gc)
-    g_max = float(g.max())
-    if not g_max > 0:
-        return F
-    normals = np.stack([gc, gr, np.zeros_like(g)], axis=1) / np.maximum(g, 1e-300)[:, None]
-    return edge_fit(X, Y, w, normals, g / g_max, F)
+    s: ImageTermSettings,
+    F: SE3,
+    n: int,
+    init: tuple[FloatArray, FloatArray] | None,
+) -> ImageError:
+    """``n`` co-visible re-solves from ``F`` (module docstring); the last one's report."""
+    t0 = time.perf_counter()
+    tgt = target.measure
+    shape = target.resolution
+    k = target.mass_scale
+    ci = tgt.intrinsics
+    m = s.covisible_margin
+    cells = cur.cells
+    X = back_project_pixels(cells[:, 0].astype(float), cells[:, 1].astype(float),
+                            cur.depth[cells[:, 0], cells[:, 1]], ci)  # fmt: skip
+    valid_frac = cur.mass[cells[:, 0], cells[:, 1]]
+    if s.measure.mass == "depth":
+        valid_frac = valid_frac / np.maximum(cur.depth[cells[:, 0], cells[:, 1]], 1e-12)
+    own_c = _inside(cells[:, 0].astype(float), cells[:, 1].astype(float), shape, m)
+    own_t = _inside(tgt.cells[:, 0].astype(float), tgt.cells[:, 1].astype(float), shape, m)
+    Xt = tgt.points if s.kind == "cloud" else back_project_pixels(
+        tgt.cells[:, 0].astype(float), tgt.cells[:, 1].astype(float),
+        tgt.depth[tgt.cells[:, 0], tgt.cells[:, 1]], ci,
+    )  # fmt: skip
+    edge = np.hypot(target.edge_rows, target.edge_cols)
+    edge_max = float(edge.max())
+    iterations = 0
+    converged = True
+    step: _Step | None = None
+    wc = np.zeros(len(X))
+    for _ in range(n):
+        Xp = F.apply(X)
+        rr, cc = _project_cells(ci, Xp)
+        wc = own_c * _inside(rr, cc, shape, m) * _in_band(Xp[:, 2], target.band, s.band_softness)
+        Z = F.inverse().apply(Xt)
+        zr, zc = _project_cells(ci, Z)
+        wt = own_t * _inside(zr, zc, shape, m) * _in_band(Z[:, 2], target.band, s.band_softness)
+        mass_c = valid_frac * (Xp[:, 2] if s.measure.mass == "depth" else 1.0)
+        a = np.nan_to_num(mass_c * wc * k)
+        b = tgt.weights * wt * k
+        if not (a.sum() > 0 and b.sum() > 0):
+            raise EmptyMeasureError(
+                "no part of the region of interest is seen in both the current and the taught "
+                "view (under the current estimate); bring the feature into view"
+            )
+        a = a * (b.sum() / a.sum())
+        if s.kind == "grid":
+            step = _grid_step(Xp, rr, cc, a, b, target, s, init)
+        else:
+            step = _cloud_step(Xp, rr, cc, a, b, target, s, init, cells)
+        init = step.potentials
+        iterations += step.iterations
+        converged &= step.converged
+        Y = step.Y
+        ok = np.all(np.isfinite(Y), axis=1) & (wc > 1e-3)
+        if not ok.any():
+            break
+        w_fit = (wc * valid_frac)[ok]
+        dF = weighted_procrustes(Xp[ok], Y[ok], w_fit)
+        if s.fit == "edges" and edge_max > 0:
+            tr, tc = step.image_cells[ok, 0], step.image_cells[ok, 1]
+            gr = _bilinear(target.edge_rows, tr, tc)
+            gc = _bilinear(target.edge_cols, tr, tc)
+            g = np.hypot(gr, gc)
+            normals = np.stack([gc, gr, np.zeros_like(g)], axis=1) / np.maximum(g, 1e-300)[:, None]
+            seen = _bilinear(target.valid_weight, np.nan_to_num(rr), np.nan_to_num(cc))
+            ok_d = (wc > 1e-3) & (seen > 0.999)
+            dF = joint_fit(Xp[ok], Y[ok], w_fit, normals, g / edge_max, Xp[ok_d],
+                           (wc * valid_frac)[ok_d], target, s.depth_weight)  # fmt: skip
+        if not np.all(np.isfinite(dF.matrix)):
+            break
+        F = target.bias_inverse @ dF @ F
+    if step is None:
+        raise EmptyMeasureError("no co-visible mass")
+    w_map = np.where(np.all(np.isfinite(step.Y), axis=1), wc * valid_frac, 0.0)
+    return ImageError(
+        F=F,
+        cost=float(step.cost),
+        iterations=int(iterations),
+        marginal_error=float(step.marginal_error),
+        converged=bool(converged),
+        potentials=step.potentials,
+        source_mass=step.source_mass,
+        target_mass=step.target_mass,
+        solve_ms=1e3 * (time.perf_counter() - t0),
+        kind=s.kind,
+        refinements=n,
+        source_cells=cells.astype(np.float64),
+        image_cells=step.image_cells,
+        map_weights=np.asarray(w_map, dtype=np.float64),
+    )
 
 
 def estimate_image_error(
@@ -412,6 +678,7 @@ def estimate_image_error(
     target: TargetMeasure,
     settings: ImageTermSettings | None = None,
     init: tuple[FloatArray, FloatArray] | None = None,
+    prior: SE3 | None = None,
 ) -> ImageError:
     """The rigid camera motion ``F`` that the OT plan between current and target realises.
 
@@ -421,6 +688,9 @@ def estimate_image_error(
         target: from :func:`prepare_target` with the same settings.
         settings: image-term settings (default :class:`ImageTermSettings`).
         init: the previous frame's ``ImageError.potentials`` (warm start), or None.
+        prior: an estimate of ``F`` to start from (the closed loop: the held estimate
+            carried to this frame); then ``prior_refinements`` re-solves are made instead of
+            ``refinements``.
 
     Returns:
         An :class:`ImageError`. A solver that stops at ``max_iter`` gives
@@ -444,88 +714,26 @@ def estimate_image_error(
             f"{target.resolution}; call prepare_target with the same settings"
         )
     cur = depth_measure(depth_m, intrinsics, s.measure, target.band)
-    tgt = target.measure
-    k = target.mass_scale
-    eps, tau = s.eps, s.tau_value
-    F: SE3 | None
-    potentials: tuple[FloatArray, FloatArray]
+    start = prior if prior is not None and np.all(np.isfinite(prior.matrix)) else SE3.identity()
+    n = s.prior_refinements if prior is not None else s.refinements
     try:
-        if s.kind == "grid":
-            A = cur.mass * k
-            B = tgt.mass * k
-            _, cols = target.resolution
-            res = sinkhorn_grid(
-                A, B, epsilon=eps, tau=tau, spacing=1.0 / cols, tol=s.tol,
-                max_iter=s.max_iter, init=init,
-            )  # fmt: skip
-            T_row, T_col, P1 = res.barycentric_map()
-            r_i = cur.cells[:, 0]
-            c_i = cur.cells[:, 1]
-            X = _back_project(tgt.intrinsics, r_i.astype(float), c_i.astype(float), cur.depth[r_i, c_i])
-            tr, tc = T_row[r_i, c_i], T_col[r_i, c_i]
-            Y = _back_project(tgt.intrinsics, tr, tc, target_depth_at(target, tr, tc))
-            w_map = P1[r_i, c_i]
-            F = _fit(X, Y, w_map, tr, tc, target, s)
-            potentials = (np.asarray(res.f), np.asarray(res.g))
-            src_mass, tgt_mass = float(A.sum()), float(B.sum())
-        else:
-            a = cur.weights * k
-            b = tgt.weights * k
-            init_c = None
-            if init is not None:
-                f_img, g0 = init
-                f_img = np.asarray(f_img, dtype=np.float64)
-                if f_img.shape != cur.mass.shape:
-                    raise ValueError(
-                        f"init[0] must be the (H, W) = {cur.mass.shape} cell image of a cloud "
-                        f"ImageError.potentials, got shape {f_img.shape}"
-                    )
-                init_c = (f_img[cur.cells[:, 0], cur.cells[:, 1]], np.asarray(g0))
-            cres = sinkhorn(
-                cur.points, a, tgt.points, b, epsilon=eps, tau=tau, tol=s.tol,
-                max_iter=s.max_iter, init=init_c,
-            )  # fmt: skip
-            T, m = cres.barycentric_map()
-            ci = tgt.intrinsics
-            with np.errstate(invalid="ignore", divide="ignore"):
-                tc = T[:, 0] / T[:, 2] * ci.fx + ci.cx
-                tr = T[:, 1] / T[:, 2] * ci.fy + ci.cy
-            w_map = m
-            F = _fit(cur.points, T, m, tr, tc, target, s)
-            f_img = np.full(cur.mass.shape, float(np.median(cres.f)))
-            f_img[cur.cells[:, 0], cur.cells[:, 1]] = cres.f
-            potentials = (f_img, np.asarray(cres.g))
-            res = cres  # type: ignore[assignment]
-            src_mass, tgt_mass = float(a.sum()), float(b.sum())
-        cost, iters, merr, conv = res.cost, res.iterations, res.marginal_error, res.converged
+        err = _refine(cur, target, s, start, n, init)
     except FloatingPointError as exc:
         log.warning("image term: the OT solver failed (%s); F = identity", exc)
-        F = None
         shape = target.resolution
-        potentials = (np.zeros(shape), np.zeros(shape if s.kind == "grid" else len(tgt.weights)))
-        cost, iters, merr, conv = float("nan"), s.max_iter, float("inf"), False
-        src_mass, tgt_mass = float(cur.mass.sum() * k), float(tgt.mass.sum() * k)
-        tr = tc = np.full(len(cur.cells), np.nan)
-        w_map = np.zeros(len(cur.cells))
-    if F is None:
+        return ImageError(
+            F=SE3.identity(), cost=float("nan"), iterations=s.max_iter, marginal_error=float("inf"),
+            converged=False,
+            potentials=(np.zeros(shape), np.zeros(shape if s.kind == "grid" else len(target.measure.weights))),  # noqa: E501
+            source_mass=float(cur.mass.sum() * target.mass_scale), target_mass=1.0,
+            solve_ms=1e3 * (time.perf_counter() - t0), kind=s.kind,
+            source_cells=cur.cells.astype(np.float64), image_cells=np.full((len(cur.cells), 2), np.nan),
+            map_weights=np.zeros(len(cur.cells)),
+        )  # fmt: skip
+    if not np.all(np.isfinite(err.F.matrix)):
         log.warning("image term: no finite transport map; F = identity, converged=False")
-        F = SE3.identity()
-        conv = False
-    return ImageError(
-        F=F,
-        cost=float(cost),
-        iterations=int(iters),
-        marginal_error=float(merr),
-        converged=bool(conv),
-        potentials=potentials,
-        source_mass=src_mass,
-        target_mass=tgt_mass,
-        solve_ms=1e3 * (time.perf_counter() - t0),
-        kind=s.kind,
-        source_cells=cur.cells.astype(np.float64),
-        image_cells=np.stack([tr, tc], axis=1),
-        map_weights=np.asarray(w_map, dtype=np.float64),
-    )
+        err = dataclasses.replace(err, F=SE3.identity(), converged=False)
+    return dataclasses.replace(err, solve_ms=1e3 * (time.perf_counter() - t0))
 
 
 def flange_correction(F_cam: SE3, T_flange_cam: SE3) -> SE3:
