@@ -47,16 +47,21 @@ def _term(world: dict, **kw: object) -> ImageTerm:
     return ImageTerm(s, world["target"], world["scenario"].camera.T_flange_cam, taught)
 
 
-def test_self_transport_bias_is_small(world: dict) -> None:
-    term = _term(world)
-    B = term.calibrate(world["taught"].depth, world["scenario"].camera.intrinsics)
+def test_taught_image_gives_the_identity(world: dict) -> None:
+    """The teaching-time bias (prepare_target) is small and removed: the taught image -> I."""
+    B = world["target"].bias_inverse.inverse()
     assert np.linalg.norm(B.translation) < 2e-3
     assert np.degrees(SO3(B.rotation).angle()) < 0.5
+    term = _term(world, mode="hybrid")
+    g = world["taught"].T_base_flange
+    info = term.on_frame(world["taught"].depth, world["scenario"].camera.intrinsics, g)
+    assert info.accepted and term.estimate is not None
+    rel = g.inverse() @ term.estimate
+    assert np.linalg.norm(rel.translation) < 0.1 * np.linalg.norm(B.translation) + 1e-5
 
 
 def test_estimate_points_towards_the_moved_feature(world: dict) -> None:
     term = _term(world, mode="hybrid")
-    term.calibrate(world["taught"].depth, world["scenario"].camera.intrinsics)
     g = world["taught"].T_base_flange
     info = term.on_frame(world["shifted"], world["scenario"].camera.intrinsics, g)
     assert info.ran and info.converged and info.accepted and info.ot_ms > 0

@@ -160,3 +160,40 @@ def project(points_cam: FloatArray, intrinsics: CameraIntrinsics) -> FloatArray:
         u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
         v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
     return np.stack([u, v], axis=-1)
+
+
+def warp_depth(depth_m: FloatArray, intrinsics: CameraIntrinsics, T_cam_moved: FloatArray) -> FloatArray:
+    """The depth image a camera moved by ``T_cam_moved`` would see of the same surfaces.
+
+    Every valid pixel is back-projected, expressed in the moved camera frame
+    (``x' = T_cam_moved^-1 x``; ``T_cam_moved`` is the moved camera's pose in the original
+    camera frame, 4x4) and forward-projected to the nearest pixel with a z-buffer (the
+    nearest surface wins). Pixels that nothing lands on read 0, as a RealSense reports
+    them: what the original view did not see (outside its image, behind a discontinuity,
+    saturated or invalid pixels) stays unseen. A test harness for known camera motions on
+    real frames.
+
+    Args:
+        depth_m: (H, W) depth in metres, 0 / NaN invalid.
+        intrinsics: the camera's intrinsics.
+        T_cam_moved: (4, 4) pose of the moved camera in the original camera frame.
+
+    Returns:
+        (H, W) float metres, 0 where nothing lands.
+    """
+    pts, valid = back_project(depth_m, intrinsics)
+    X = pts[valid]
+    T = np.asarray(T_cam_moved, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_cam_moved must be a finite 4x4 pose, got shape {T.shape}")
+    R, t = T[:3, :3], T[:3, 3]
+    Y = (X - t) @ R  # R^T (x - t), row-wise
+    front = Y[:, 2] > 1e-9
+    Y = Y[front]
+    uv = np.rint(project(Y, intrinsics)).astype(np.int64)
+    H, W = intrinsics.shape
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    out = np.full(H * W, np.inf)
+    np.minimum.at(out, uv[ok, 1] * W + uv[ok, 0], Y[ok, 2])
+    out[~np.isfinite(out)] = 0.0
+    return out.reshape(H, W)

@@ -21,6 +21,7 @@ Exit codes: 0 solved, 2 bad input (one line ``geoservo: error: ...`` on stderr).
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,19 @@ def _cmd_transport(args: argparse.Namespace) -> int:
         print(f"geoservo: error: {exc}", file=sys.stderr)
         return 2
     near, far = target.band
+    if args.json:
+        doc = {
+            "kind": args.kind, "resolution": list(measure.resolution), "band": [near, far],
+            "epsilon": settings.eps, "tau": settings.tau_value, "iterations": err.iterations,
+            "refinements": err.refinements, "converged": err.converged,
+            "marginal_error": err.marginal_error if np.isfinite(err.marginal_error) else None,
+            "cost": err.cost if np.isfinite(err.cost) else None,
+            "source_mass": err.source_mass, "target_mass": err.target_mass, "time_ms": err.solve_ms,
+            "F": err.F.matrix.tolist(),
+            "translation_mm": (1e3 * err.F.translation).tolist(),
+        }  # fmt: skip
+        print(json.dumps(doc, allow_nan=False))
+        return 0
     print(f"measure: {args.kind} {measure.resolution[0]}x{measure.resolution[1]}, "
           f"band {near:.3f}-{far:.3f} m, mass {measure.mass}")  # fmt: skip
     print(f"epsilon {settings.eps:.3g}  tau {settings.tau_value:.3g}")
@@ -233,4 +247,5 @@ def register(subparsers: Any) -> None:
     p.add_argument("--tau", type=float, default=None, help="marginal relaxation")
     p.add_argument("--max-iter", type=int, default=1000, help="solver iteration cap")
     p.add_argument("--max-arrows", type=int, default=300, help="arrows drawn with --plot")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     p.set_defaults(func=_cmd_transport)

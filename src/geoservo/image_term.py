@@ -115,24 +115,11 @@ class ImageTerm:
         self.T_flange_cam = T_flange_cam
         self.taught = taught
         self.estimate: SE3 | None = None
-        self.bias_inverse = SE3.identity()
+        #: the taught camera pose as the last accepted image estimate places it (base frame):
+        #: the prior of the next frame's estimate
+        self._target_cam: SE3 | None = None
         self._potentials: tuple[FloatArray, FloatArray] | None = None
         self._solved = False
-
-    def calibrate(self, target_depth_m: FloatArray, intrinsics: CameraIntrinsics) -> SE3:
-        """Measure the estimator's bias on the taught image itself and remove it from now on.
-
-        The OT estimate of the taught image against itself should be the identity;
-        entropic blur at the measure's edges and the fit make it a small motion ``B``
-        instead. Near the target the estimate is ``F_true B`` to first order, so
-        ``F B^-1`` is used. Returns ``B``.
-        """
-        err = estimate_image_error(target_depth_m, intrinsics, self.target, self.settings.image)
-        if err.converged and np.all(np.isfinite(err.F.matrix)):
-            self.bias_inverse = err.F.inverse()
-        else:
-            log.warning("image term: the self-transport calibration did not converge; no debiasing")
-        return err.F
 
     def _within_trust(self, correction: SE3) -> bool:
         return (
@@ -157,10 +144,13 @@ class ImageTerm:
         if self.settings.ot_update == "init" and self._solved:
             return ImageFrameInfo(accepted=self.estimate is not None)
         t0 = time.perf_counter()
+        T_base_cam = T_base_flange @ self.T_flange_cam
+        prior = None if self._target_cam is None else self._target_cam.inverse() @ T_base_cam
         try:
             err = estimate_image_error(
-                depth_m, intrinsics, self.target, self.settings.image, init=self._potentials
-            )
+                depth_m, intrinsics, self.target, self.settings.image, init=self._potentials,
+                prior=prior,
+            )  # fmt: skip
         except EmptyMeasureError as exc:
             # the feature is not (yet) in the region of interest: no estimate this frame
             log.debug("image term skipped a frame: %s", exc)
@@ -172,7 +162,7 @@ class ImageTerm:
                 ran=True,
             )
         ms = 1e3 * (time.perf_counter() - t0)
-        F = err.F @ self.bias_inverse
+        F = err.F
         finite = bool(np.all(np.isfinite(F.matrix)))
         image_error = float(np.linalg.norm(F.log())) if finite else float("nan")
         accepted = False
@@ -185,6 +175,8 @@ class ImageTerm:
             elif self._within_trust(correction):
                 self.estimate = T_base_flange @ correction
                 accepted = True
+            if accepted:
+                self._target_cam = T_base_cam @ F.inverse()
         # "init": solve until one estimate is accepted (the start may be outside the
         # trust region or the feature outside the region of interest), then never again
         self._solved = accepted

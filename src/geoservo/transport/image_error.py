@@ -118,7 +118,7 @@ class ImageTermSettings:
     prior_refinements: int = 1
     covisible_margin: float = 1.0
     band_softness: float = 0.02
-    depth_weight: float = 100.0
+    depth_weight: float = 300.0
 
     def __post_init__(self) -> None:
         if self.fit not in ("edges", "points"):
