@@ -81,7 +81,7 @@ def test_warp_is_exact_for_known_motions(real: dict[str, np.ndarray]) -> None:
     assert np.array_equal(same > 0, valid)
     assert np.max(np.abs(same[valid] - metres[valid])) < 1e-12
     back = warp_depth(metres, INTR, _motion([0, 0, -1], [0, 0, 0]).matrix)  # 1 cm backwards
-    c = (slice(230, 250), slice(420, 440))  # on the plate, inside the image after the move
+    c = (slice(400, 420), slice(500, 520))  # on the plate, inside the image after the move
     both = (back[c] > 0) & (metres[c] > 0)
     assert both.mean() > 0.5
     assert np.median(back[c][both] - metres[c][both]) == pytest.approx(0.01, abs=2e-3)
