@@ -8,7 +8,11 @@ The paper's run-time distance between poses ``g0`` and ``g1`` is
 
 with the metric ``G = Mt^-1`` (the inverse task-space mass, Appendix B),
 ``G_p`` its upper-left (translational) and ``G_R`` its lower-right
-(rotational) 3x3 block. It is reported as the paper reports it, beside the
+(rotational) 3x3 block. ``G`` is evaluated in the bounded form
+``J_b M^-1 J_b^T`` (``geoservo.robot.inverse_task_space_mass``, ``ArmTerms.Mt_inv``):
+exactly ``inv(Mt)`` away from singularities, finite and continuous through
+them (``inv(Mt)`` with the damped inverse is not: it grows without bound
+along the singular direction). It is reported as the paper reports it, beside the
 plain position error (m) and rotation angle (rad).
 """
 
@@ -49,7 +53,7 @@ def rotation_angle(R0: FloatArray, R1: FloatArray) -> float:
 
 
 def pose_distance(pose: SE3, target: SE3, metric: ArrayLike) -> PoseDistance:
-    """The paper's distance with metric ``G`` (6x6, usually ``Mt^-1``), plus plain errors."""
+    """The paper's distance with metric ``G`` (6x6, usually ``ArmTerms.Mt_inv``), plus plain errors."""
     G = np.asarray(metric, dtype=np.float64)
     dp = pose.translation - target.translation
     angle = rotation_angle(pose.rotation, target.rotation)

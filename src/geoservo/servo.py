@@ -178,7 +178,7 @@ def run_servo(
             cmd, law_state = law.step(terms, target, law_state, u_dc)
             if on_camera:
                 loop_ms = 1e3 * (time.perf_counter() - wall0)
-                dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
+                dist = pose_distance(terms.T_base_flange, target, terms.Mt_inv)
                 run.append(
                     t=now - t0,
                     q=js.q,

@@ -193,6 +193,23 @@ def task_space_mass(M: FloatArray, J_inv: FloatArray) -> FloatArray:
     return 0.5 * (Mt + Mt.T)
 
 
+def inverse_task_space_mass(M: FloatArray, J: FloatArray) -> FloatArray:
+    """``Mt^-1 = J_b M^-1 J_b^T`` (6x6), exact and bounded, symmetrised.
+
+    Equals ``inv(Mt)`` wherever ``J_b`` is invertible (``Mt = J_b^-T M J_b^-1``),
+    and stays finite at a singularity (its norm is bounded by
+    ``|J_b|^2 / lambda_min(M)``), where ``inv(Mt)`` built from the damped inverse
+    blows up along the singular direction. Used as the paper's metric ``G``
+    (Appendix B).
+
+    Args:
+        M: (6,6) joint mass matrix (kg m^2), symmetric positive definite.
+        J: (6,6) body Jacobian, rows (v, w).
+    """
+    G = J @ np.linalg.solve(M, J.T)
+    return np.asarray(0.5 * (G + G.T), dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class ArmTerms:
     """Everything the controller needs about the arm at one joint state.
@@ -204,6 +221,8 @@ class ArmTerms:
         J_b_inv: (6,6) damped inverse of ``J_b``.
         M: (6,6) joint mass matrix (with armature).
         Mt: (6,6) task-space mass ``J_b^-T M J_b^-1``.
+        Mt_inv: (6,6) its inverse in the bounded form ``J_b M^-1 J_b^T``
+            (:func:`inverse_task_space_mass`), the paper's metric ``G``.
         gravity: (6,) generalised gravity torque ``G(q)``.
         xi: (6,) body twist ``J_b qd``.
         momentum: (6,) conjugate momentum ``p = Mt xi`` (eq. momenta).
@@ -218,6 +237,7 @@ class ArmTerms:
     J_b_inv: FloatArray
     M: FloatArray
     Mt: FloatArray
+    Mt_inv: FloatArray
     gravity: FloatArray
     xi: FloatArray
     momentum: FloatArray
@@ -258,6 +278,7 @@ def compute_terms(model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike) 
         J_b_inv=J_inv,
         M=M,
         Mt=Mt,
+        Mt_inv=inverse_task_space_mass(M, J),
         gravity=G,
         xi=xi,
         momentum=J_inv.T @ (M @ qdv),
