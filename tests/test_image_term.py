@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from geoservo.control import Gains, geometric_error
+from geoservo.control.passivity import shaped_potential
 from geoservo.control.steering import steering_acceleration
 from geoservo.experiment import teach
 from geoservo.image_term import ImageServoSettings, ImageTerm
@@ -99,7 +100,8 @@ def test_image_mode_clips_to_the_trust_region(world: dict) -> None:
     assert np.linalg.norm(rel.log()[:3]) <= 0.002 + 1e-9
 
 
-def test_u_dc_is_steering_plus_disturbance_compensation(world: dict) -> None:
+def test_hybrid_u_dc_moves_the_equilibrium_to_the_target_in_use(world: dict) -> None:
+    """hybrid: u_DC = e(g, g*) - e(g, g_hat), so u_ES(g*) + u_DC = u_ES(g_hat); image: steering."""
     term = _term(world, mode="hybrid", horizon=0.7)
     model = world["model"]
     rng = np.random.default_rng(0)
@@ -113,9 +115,10 @@ def test_u_dc_is_steering_plus_disturbance_compensation(world: dict) -> None:
     term.estimate = est
     gains = Gains()
     g = terms.T_base_flange
-    expected = terms.Mt @ steering_acceleration((g.inverse() @ est).log(), terms.xi, 0.7)
-    expected += geometric_error(g, world["taught"].T_base_flange, gains)
-    expected -= geometric_error(g, est, gains)
+    # before the filter moves, g_hat = g*: no compensation
+    np.testing.assert_array_equal(term.wrench(terms, gains), np.zeros(6))
+    term.target_in_use = est
+    expected = geometric_error(g, world["taught"].T_base_flange, gains) - geometric_error(g, est, gains)
     np.testing.assert_allclose(term.wrench(terms, gains), expected, atol=1e-12)
     img = _term(world, mode="image", horizon=0.7)
     img.estimate = est
@@ -124,6 +127,44 @@ def test_u_dc_is_steering_plus_disturbance_compensation(world: dict) -> None:
         terms.Mt @ steering_acceleration((g.inverse() @ est).log(), terms.xi, 0.7),
         atol=1e-12,
     )
+
+
+def test_target_filter_is_rate_limited_and_logs_the_energy_it_injects(world: dict) -> None:
+    """Each step: g_hat moves towards the estimate by at most v dt, w dt; the returned
+    energy is V(g, g_hat_new) - V(g, g_hat_old) and obeys the stated bound; g_hat reaches
+    the estimate."""
+    v, w, dt = 0.05, np.radians(5.0), 0.001
+    term = _term(world, mode="hybrid", target_rate_translation=v, target_rate_rotation=w)
+    gains = Gains()
+    taught = world["taught"].T_base_flange
+    est = world["D"] @ taught
+    g = taught @ SE3.exp(np.array([0.01, -0.02, 0.005, 0.02, 0.0, -0.01]))  # the arm, elsewhere
+    assert term.advance(g, dt, gains) == 0.0  # no estimate yet: g_hat = g*, nothing injected
+    term.estimate = est
+    total = 0.0
+    Kp, KR = np.linalg.norm(gains.Kp, 2), np.linalg.norm(gains.KR, 2)
+    for _ in range(3000):
+        old = term.target_in_use
+        assert old is not None
+        E = term.advance(g, dt, gains)
+        new = term.target_in_use
+        assert new is not None
+        step = (old.inverse() @ new).log()
+        assert np.linalg.norm(step[:3]) <= v * dt * (1 + 1e-9)
+        assert np.linalg.norm(step[3:]) <= w * dt * (1 + 1e-9)
+        jump = shaped_potential(g, new, gains) - shaped_potential(g, old, gains)
+        assert abs(E - jump) <= 1e-15
+        bound = (Kp * np.linalg.norm(g.translation - old.translation) * v + KR * w) * dt
+        assert abs(E) <= bound * 1.01 + 1e-12
+        total += E
+    final = term.target_in_use
+    assert final is not None
+    assert np.linalg.norm((final.inverse() @ est).log()) < 1e-4
+    # the injections add up to the change of the shaped potential at this pose
+    assert total == pytest.approx(
+        shaped_potential(g, final, gains) - shaped_potential(g, taught, gains), rel=1e-9
+    )
+    assert term.energy_offset(g, gains) == pytest.approx(total, rel=1e-9)
 
 
 def test_bad_frames_never_give_a_command(world: dict) -> None:

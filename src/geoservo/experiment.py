@@ -98,6 +98,8 @@ def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) 
         horizon=c.horizon,
         trust_translation=c.trust_translation,
         trust_rotation=float(np.radians(c.trust_rotation_deg)),
+        target_rate_translation=c.target_rate_translation,
+        target_rate_rotation=float(np.radians(c.target_rate_rotation_deg)),
         image=image,
     )
     return ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)

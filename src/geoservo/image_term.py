@@ -16,13 +16,32 @@ the arm's own motion. At the servo rate:
 * steering (eq. udc_control, minimum energy through the Gramian of the
   per-axis double integrator, horizon ``h``): ``u_steer = Mt (6 zeta / h^2 - 4 xi / h)``;
 * ``image`` mode: ``u_DC = u_steer`` (with gravity compensation and ``u_DI``);
-* ``hybrid`` mode: ``u_DC = u_steer + e(g, g*) - e(g, g_img)``: the
-  disturbance compensation moves the energy-shaping equilibrium from the
-  taught pose ``g*`` to where the image says the target is. Without it the
-  stale taught pose holds the arm off a displaced feature. In hybrid mode an
-  estimate is only accepted inside a trust region around the current pose
-  (far from the target the one-solve estimate is not a contraction), and the
-  law is the pose law until one is.
+* ``hybrid`` mode, the law and its energy argument. The energy-shaping
+  equilibrium is a target estimate ``g_hat`` that starts at the taught pose
+  ``g*`` and follows the accepted image estimates ``g_img`` through a
+  rate-limited first-order filter on SE(3), advanced every servo step ``dt``:
+
+      delta = log(g_hat^-1 g_img),  g_hat <- g_hat exp(clip(min(1, dt / h) delta)),
+
+  ``clip`` scaling the step so that its translation is at most
+  ``target_rate_translation dt`` and its rotation at most
+  ``target_rate_rotation dt``. The law is the pose law towards ``g_hat``:
+  ``u = u_ES(g*) + u_DI + u_DC`` with the disturbance compensation
+  ``u_DC = e(g, g*) - e(g, g_hat)``, so that ``u = J_b^-T G - p^x xi - e(g, g_hat) - K_d xi``
+  exactly. With ``H_d(g, p, g_hat) = 1/2 p^T Mt^-1 p + V(g, g_hat)``
+  (eq. hd-desired against ``g_hat``), Theorem 1 gives
+  ``dH_d/dt = -xi^T K_d xi <= 0`` while ``g_hat`` is held, and each filter step
+  changes ``H_d`` by the energy it injects,
+  ``E_k = V(g, g_hat_new) - V(g, g_hat_old)``, which is computed and logged, and bounded:
+  ``|E_k| <= (|K_p| |x - x_hat| v_max + |K_R| w_max) dt + O(dt^2)``
+  (``v_max, w_max`` the filter's rate limits), so over any interval
+  ``H_d(t1) - H_d(t0) <= sum of E_k`` in it. The energy ever injected is at most
+  the shaped potential's change along the filter's path from ``g*`` (it is
+  zero when the image agrees with the taught pose). An estimate is only accepted
+  inside a trust region around the current pose (far from the target the
+  one-solve estimate is not a contraction); until one is, ``g_hat = g*`` and the
+  law is the pose law. (Before issue 9 ``u_DC`` also carried the steering
+  ``u_steer``: a second, ``Mt``-weighted spring and damper with no energy argument.)
 """
 
 from __future__ import annotations
@@ -36,7 +55,7 @@ from numpy.typing import NDArray
 
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
-from geoservo.control.passivity import geometric_error
+from geoservo.control.passivity import geometric_error, shaped_potential
 from geoservo.control.steering import steering_acceleration
 from geoservo.lie import SE3, SO3
 from geoservo.robot.model import ArmTerms
@@ -62,7 +81,10 @@ class ImageServoSettings:
         mode: "hybrid" or "image".
         ot_update: "every_frame" (re-solve each frame, warm-started) or "init" (solve until
             one estimate is accepted, then carry it with the arm's motion).
-        horizon: ``h`` (s) of the minimum-energy steering.
+        horizon: ``h`` (s) of the minimum-energy steering (image mode) and the time
+            constant of the target filter (hybrid).
+        target_rate_translation: (m/s) hybrid: the target estimate moves at most this fast.
+        target_rate_rotation: (rad/s) the same for rotation.
         trust_translation: (m) largest correction accepted (hybrid) or applied per frame (image).
         trust_rotation: (rad) the same for rotation.
         image: measure and solver settings.
@@ -73,6 +95,8 @@ class ImageServoSettings:
     horizon: float = 0.5
     trust_translation: float = 0.08
     trust_rotation: float = float(np.radians(8.0))
+    target_rate_translation: float = 0.05
+    target_rate_rotation: float = float(np.radians(5.0))
     image: ImageTermSettings = field(default_factory=ImageTermSettings)
 
     def __post_init__(self) -> None:
@@ -82,6 +106,9 @@ class ImageServoSettings:
             raise ValueError(f"controller.ot_update must be one of {OT_UPDATES}, got {self.ot_update!r}")
         if not self.horizon > 0:
             raise ValueError(f"controller.horizon must be positive, got {self.horizon}")
+        for name in ("target_rate_translation", "target_rate_rotation"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"controller.{name} must be positive, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -115,6 +142,8 @@ class ImageTerm:
         self.T_flange_cam = T_flange_cam
         self.taught = taught
         self.estimate: SE3 | None = None
+        #: hybrid: the energy-shaping equilibrium in use, ``g_hat`` (starts at ``g*``)
+        self.target_in_use: SE3 | None = taught if settings.mode == "hybrid" else None
         self.bias_inverse = SE3.identity()
         self._potentials: tuple[FloatArray, FloatArray] | None = None
         self._solved = False
@@ -213,14 +242,56 @@ class ImageTerm:
         rel = T_base_flange.inverse() @ self.estimate
         return float(np.linalg.norm(rel.translation)), SO3(rel.rotation).angle()
 
+    def advance(self, T_base_flange: SE3, dt: float, gains: Gains) -> float:
+        """Hybrid: one servo step of the target filter; returns the energy it injects (J).
+
+        ``E = V(g, g_hat_new) - V(g, g_hat_old)`` at the current pose ``g``: the jump of
+        ``H_d`` (against the target in use) that the update causes. Zero in image mode,
+        before any accepted estimate, and once ``g_hat`` has reached the estimate.
+        """
+        if self.target_in_use is None or self.estimate is None:
+            return 0.0
+        s = self.settings
+        old = self.target_in_use
+        delta = (old.inverse() @ self.estimate).log()
+        step = min(1.0, dt / s.horizon) * delta
+        t, r = float(np.linalg.norm(step[:3])), float(np.linalg.norm(step[3:]))
+        scale = 1.0
+        if t > s.target_rate_translation * dt:
+            scale = min(scale, s.target_rate_translation * dt / t)
+        if r > s.target_rate_rotation * dt:
+            scale = min(scale, s.target_rate_rotation * dt / r)
+        if not np.any(step):
+            return 0.0
+        new = old @ SE3.exp(scale * step)
+        self.target_in_use = new
+        return shaped_potential(T_base_flange, new, gains) - shaped_potential(T_base_flange, old, gains)
+
+    def energy_offset(self, T_base_flange: SE3, gains: Gains) -> float:
+        """``V(g, g_hat) - V(g, g*)`` (J): ``H_d`` against the target in use minus ``H_d``
+        against the taught pose (0 outside hybrid mode)."""
+        if self.target_in_use is None or self.taught is None:
+            return 0.0
+        return shaped_potential(T_base_flange, self.target_in_use, gains) - shaped_potential(
+            T_base_flange, self.taught, gains
+        )
+
     def wrench(self, terms: ArmTerms, gains: Gains) -> FloatArray:
-        """``u_DC`` (6,) at the current state (servo rate); zero before any estimate."""
+        """``u_DC`` (6,) at the current state (servo rate); zero before any estimate.
+
+        ``image``: the minimum-energy steering towards the estimate; ``hybrid``: the
+        disturbance compensation ``e(g, g*) - e(g, g_hat)`` (see the module docstring).
+        """
+        g = terms.T_base_flange
+        if self.settings.mode == "hybrid":
+            assert self.taught is not None and self.target_in_use is not None
+            return np.asarray(
+                geometric_error(g, self.taught, gains) - geometric_error(g, self.target_in_use, gains),
+                dtype=np.float64,
+            )
         if self.estimate is None:
             return np.zeros(6)
-        g = terms.T_base_flange
         zeta = (g.inverse() @ self.estimate).log()
-        u = terms.Mt @ steering_acceleration(zeta, terms.xi, self.settings.horizon)
-        if self.settings.mode == "hybrid":
-            assert self.taught is not None
-            u = u + geometric_error(g, self.taught, gains) - geometric_error(g, self.estimate, gains)
-        return np.asarray(u, dtype=np.float64)
+        return np.asarray(
+            terms.Mt @ steering_acceleration(zeta, terms.xi, self.settings.horizon), dtype=np.float64
+        )

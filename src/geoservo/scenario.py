@@ -72,6 +72,8 @@ class ControllerSettings:
     horizon: float = 0.5
     trust_translation: float = 0.08
     trust_rotation_deg: float = 8.0
+    target_rate_translation: float = 0.05
+    target_rate_rotation_deg: float = 5.0
 
     @property
     def servo_rate(self) -> float:
@@ -212,6 +214,8 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             "horizon",
             "trust_translation",
             "trust_rotation_deg",
+            "target_rate_translation",
+            "target_rate_rotation_deg",
         },
         "controller",
     )
@@ -254,6 +258,12 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
         horizon=_number(t.get("horizon", 0.5), w + "horizon"),
         trust_translation=_number(t.get("trust_translation", 0.08), w + "trust_translation"),
         trust_rotation_deg=_number(t.get("trust_rotation_deg", 8.0), w + "trust_rotation_deg"),
+        target_rate_translation=_number(
+            t.get("target_rate_translation", 0.05), w + "target_rate_translation"
+        ),
+        target_rate_rotation_deg=_number(
+            t.get("target_rate_rotation_deg", 5.0), w + "target_rate_rotation_deg"
+        ),
     )
 
 

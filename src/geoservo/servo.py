@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import Command, LawState, ServoLaw
 from geoservo.dynamics.port_hamiltonian import hamiltonian
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
@@ -160,6 +161,7 @@ def run_servo(
     frame_index = 0
     snapshots = set(settings.snapshot_steps)
     last_frame: DepthFrame | None = None
+    injected = 0.0  # energy injected by target updates since the previous row (J)
     try:
         while True:
             now = pacer.now()
@@ -174,11 +176,15 @@ def run_servo(
             if image_term is not None:
                 if on_camera and last_frame is not None:
                     info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                injected += image_term.advance(terms.T_base_flange, dt, law.gains)
                 u_dc = image_term.wrench(terms, law.gains)
             cmd, law_state = law.step(terms, target, law_state, u_dc)
             if on_camera:
                 loop_ms = 1e3 * (time.perf_counter() - wall0)
                 dist = pose_distance(terms.T_base_flange, target, terms.Mt_inv)
+                offset = (
+                    0.0 if image_term is None else image_term.energy_offset(terms.T_base_flange, law.gains)
+                )
                 run.append(
                     t=now - t0,
                     q=js.q,
@@ -187,8 +193,13 @@ def run_servo(
                     u=cmd.u,
                     u_ES=cmd.u_ES,
                     u_DI=cmd.u_DI,
+                    u_gravity=cmd.u_gravity,
                     H=hamiltonian(terms, potential_energy(model, data, js.q)),
-                    H_d=cmd.H_d,
+                    H_d=cmd.H_d + offset,
+                    H_d_taught=cmd.H_d
+                    if law.pose_term
+                    else cmd.H_d + shaped_potential(terms.T_base_flange, target, law.gains),
+                    energy_injected=injected,
                     geodesic=dist.geodesic,
                     delta_p=dist.delta_p,
                     delta_R=dist.delta_R,
@@ -213,6 +224,7 @@ def run_servo(
                         remaining_position=np.nan if remaining is None else remaining[0],
                         remaining_rotation=np.nan if remaining is None else remaining[1],
                     )
+                injected = 0.0
                 if frame_index in snapshots and last_frame is not None:
                     run.depth.append(last_frame.depth.astype(np.float32))
                     run.depth_t.append(now - t0)

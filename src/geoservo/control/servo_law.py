@@ -76,6 +76,8 @@ class Command:
         twist: (6,) flange body twist command (velocity drive) or zeros.
         u: (6,) the body wrench ``u_ES + u_DI + u_DC``.
         u_ES, u_DI, u_DC: (6,) its parts.
+        u_gravity: (6,) the gravity part of ``u_ES`` (``J_b^-T G`` in torque drive; zero in
+            velocity drive, where gravity is the arm's own business).
         H_d: desired energy at this state (J).
         saturated: the command was clipped or scaled to a limit.
         safe_fallback: the raw command was not finite and was replaced.
@@ -88,6 +90,7 @@ class Command:
     u_ES: FloatArray
     u_DI: FloatArray
     u_DC: FloatArray
+    u_gravity: FloatArray
     H_d: float
     saturated: bool
     safe_fallback: bool
@@ -170,6 +173,7 @@ class ServoLaw:
             u_ES=pc.u_ES,
             u_DI=pc.u_DI,
             u_DC=dc,
+            u_gravity=terms.J_b_inv.T @ terms.gravity,
             H_d=pc.H_d,
             saturated=bool(np.any(clipped != tau)),
             safe_fallback=fallback,
@@ -207,6 +211,7 @@ class ServoLaw:
             u_ES=u_es,
             u_DI=u_di,
             u_DC=dc,
+            u_gravity=np.zeros(6),
             H_d=kinetic + potential,
             saturated=scale < 1.0,
             safe_fallback=fallback,
