@@ -262,3 +262,30 @@ def test_individual_functions_raise_missing_data(tmp_path: Path) -> None:
     with pytest.raises(plots.MissingDataError):
         plots.plot_energy({"a_geodesic": np.zeros(3)}, tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_fig5d_is_the_input_without_gravity(tmp_path: Path) -> None:
+    """Panel (d) plots u - u_gravity, which goes to zero where u itself settles on the
+    gravity load; without u_gravity (older files) it falls back to u as logged."""
+    traj = make_traj(("pose1",))
+    t = traj["pose1_t"]
+    gravity = np.tile([0.0, 0.0, 59.0, 5.0, 0.0, 0.0], (T, 1))
+    traj["pose1_u"] = gravity + np.exp(-t)[:, None] * np.ones(6)
+    traj["pose1_u_gravity"] = gravity
+    out = plots._input_without_gravity(traj, "pose1", warn=True)
+    assert out is not None and out[2]
+    np.testing.assert_allclose(out[1][-1], np.exp(-t[-1]) * np.ones(6))
+    assert np.linalg.norm(out[1][-1]) < 0.05
+    del traj["pose1_u_gravity"]
+    old = plots._input_without_gravity(traj, "pose1", warn=True)
+    assert old is not None and not old[2]
+    assert np.linalg.norm(old[1][-1, :3]) > 50
+    img = assert_png(plots.plot_fig5(make_traj(("pose1",)), tmp_path)[3])
+    assert img.shape[1] >= 9 * plots.DPI  # 2 x 2: norms above, signed components below
+
+
+def test_energy_rises_count_only_what_the_injection_does_not_pay_for() -> None:
+    hd = np.array([1.0, 0.9, 1.4, 1.3, 1.35])
+    assert plots.energy_rises(hd, np.zeros(5)) == 2
+    assert plots.energy_rises(hd, np.array([0.0, 0.0, 0.5, 0.0, 0.05])) == 0
+    assert plots.energy_rises(hd, np.array([0.0, 0.0, 0.49, 0.0, 0.05])) == 1

@@ -11,7 +11,10 @@ Keys, for each run name ``N`` (for instance ``"pose1"``):
 - ``N_q`` (T, 6), ``N_qd`` (T, 6) joint angles (rad) and rates (rad/s)
 - ``N_T_base_flange`` (T, 4, 4) flange pose in the base frame, m
 - ``N_u`` (T, 6) applied wrench, force (N) then torque (N m)
-- ``N_H``, ``N_H_d`` (T,) Hamiltonian and desired (shaped) energy, J
+- ``N_H``, ``N_H_d`` (T,) Hamiltonian and desired (shaped) energy against the target in
+  use, J; optional ``N_H_d_taught`` (against the taught pose) and ``N_energy_injected``
+  (energy injected by target updates since the previous row), J
+- optional ``N_u_gravity`` (T, 6), the gravity part of ``N_u``; Fig. 5(d) plots ``N_u - N_u_gravity``
 - ``N_geodesic``, ``N_delta_p``, ``N_delta_R`` (T,) the paper's distance ``d`` and its
   two parts (paper Appendix B; dimensionless, as the paper reports them)
 - ``N_kinetic`` (T,) kinetic energy, J
@@ -44,6 +47,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MissingDataError",
+    "energy_rises",
     "plot_energy",
     "plot_errors",
     "plot_fig4",
@@ -203,6 +207,28 @@ def _draw_scalar(key: str, ylabel: str, title: str) -> _Draw:
     return draw
 
 
+def _input_without_gravity(
+    traj: Trajectories, name: str, warn: bool
+) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """``(t, u - u_gravity, gravity_removed)`` for run ``name``: the paper's Fig. 5(d)
+    input, the wrench of ``u_ES + u_DI (+ u_DC)`` without the gravity wrench."""
+    s = _series(traj, name, "u", "Fig. 5 u", warn=warn)
+    if s is None:
+        return None
+    t, u = s
+    if u.ndim != 2 or u.shape[1] != 6:
+        if warn:
+            logger.warning("Fig. 5 u: run %r has u of shape %s, not (T, 6)", name, u.shape)
+        return None
+    g = _get(traj, f"{name}_u_gravity")
+    if g is None or np.shape(g) != np.shape(u):
+        return t, u, False  # an older file: u as logged, gravity included
+    return t, u - np.asarray(g, dtype=float)[: len(u)], True
+
+
+_COMPONENT_STYLES = ("-", "--", ":")
+
+
 def _draw_input(
     traj: Trajectories,
     names: Sequence[str],
@@ -210,23 +236,32 @@ def _draw_input(
     axes: list[Axes],
     warn: bool,
 ) -> bool:
-    """(d) input u_t: norm of the force part (N) and of the torque part (N m) per run."""
-    ax_f, ax_m = axes
+    """(d) input u_t without gravity: norms of force (N) and torque (N m), and their
+    signed components (x solid, y dashed, z dotted). Axes: force norm, torque norm,
+    force components, torque components."""
+    ax_f, ax_m, ax_fc, ax_mc = axes
     drawn = False
+    removed = True
     for name in names:
-        s = _series(traj, name, "u", "Fig. 5 u", warn=warn)
+        s = _input_without_gravity(traj, name, warn)
         if s is None:
             continue
-        t, u = s
-        if u.ndim != 2 or u.shape[1] != 6:
-            if warn:
-                logger.warning("Fig. 5 u: run %r has u of shape %s, not (T, 6)", name, u.shape)
-            continue
-        ax_f.plot(t, np.linalg.norm(u[:, :3], axis=1), color=colours[name], label=name, lw=1.6)
-        ax_m.plot(t, np.linalg.norm(u[:, 3:], axis=1), color=colours[name], label=name, lw=1.6)
+        t, u, no_gravity = s
+        removed &= no_gravity
+        c = colours[name]
+        ax_f.plot(t, np.linalg.norm(u[:, :3], axis=1), color=c, label=name, lw=1.6)
+        ax_m.plot(t, np.linalg.norm(u[:, 3:], axis=1), color=c, label=name, lw=1.6)
+        for i, style in enumerate(_COMPONENT_STYLES):
+            ax_fc.plot(t, u[:, i], color=c, ls=style, lw=1.0)
+            ax_mc.plot(t, u[:, 3 + i], color=c, ls=style, lw=1.0)
         drawn = True
-    _style(ax_f, r"force $\|\mathbf{f}_t\|$ (N)", r"(d) input $\mathbf{u}_t$: force")
-    _style(ax_m, r"torque $\|\boldsymbol{\tau}_t\|$ (N m)", r"(d) input $\mathbf{u}_t$: torque")
+    what = "without gravity" if removed else "(gravity included: no u_gravity)"
+    _style(ax_f, r"force $\|\mathbf{f}_t\|$ (N)", rf"(d) input $\mathbf{{u}}_t$ {what}: force")
+    _style(ax_m, r"torque $\|\mathbf{m}_t\|$ (N m)", rf"(d) input $\mathbf{{u}}_t$ {what}: torque")
+    _style(ax_fc, r"$f_x, f_y, f_z$ (N)", "(d) force components (x -, y --, z :)", legend=False)
+    _style(ax_mc, r"$m_x, m_y, m_z$ (N m)", "(d) torque components (x -, y --, z :)", legend=False)
+    for ax in (ax_fc, ax_mc):
+        ax.axhline(0.0, color="0.5", lw=0.6)
     return drawn
 
 
@@ -246,7 +281,7 @@ _FIG5_PANELS: tuple[_Panel, ...] = (
         "fig5c_delta_R.png",
         _draw_scalar("delta_R", r"$\delta_R(g_t, g^*)$ (dimensionless)", r"(c) rotation term $\delta_R$"),
     ),
-    _Panel("d", "fig5d_input.png", _draw_input, n_axes=2),
+    _Panel("d", "fig5d_input.png", _draw_input, n_axes=4),
     _Panel(
         "e",
         "fig5e_kinetic.png",
@@ -260,8 +295,10 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
 
     Panels: (a) the paper's geodesic distance ``d`` (dimensionless); (b) ``delta_p`` and
     (c) ``delta_R``, its position and rotation terms (dimensionless, the paper's metric
-    ``G = Mt^-1``); (d) the input ``u_t`` as the norm of its force part (N) and of its
-    torque part (N m), in two stacked axes; (e) kinetic energy (J).
+    ``G = Mt^-1``); (d) the input ``u_t`` as the paper plots it, without the gravity
+    wrench (``N_u - N_u_gravity``: ``u_ES + u_DI (+ u_DC)`` less ``J_b^-T G``), which goes
+    to zero at the target: the norm of its force part (N) and of its torque part
+    (N m), with their signed components below; (e) kinetic energy (J).
 
     Writes ``fig5_all.png`` (all panels: a b c on top, d-force d-torque e below) and one
     PNG per panel (``fig5a_geodesic.png``, ``fig5b_delta_p.png``, ``fig5c_delta_R.png``,
@@ -285,25 +322,34 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
         if panel.n_axes == 1:
             fig, ax = plt.subplots(figsize=(5.0, 3.6))
             axes = [ax]
-        else:
-            fig, axs = plt.subplots(panel.n_axes, 1, figsize=(5.0, 5.2), sharex=True)
-            axes = list(axs)
+        else:  # 2 x (n_axes / 2): top row first
+            fig, axs = plt.subplots(2, panel.n_axes // 2, figsize=(9.0, 6.0), sharex=True)
+            axes = list(np.asarray(axs).reshape(-1))
         if panel.draw(traj, names, colours, axes, True):
-            for ax in axes[:-1]:
-                ax.set_xlabel("")  # shared time axis: label only the bottom one
+            top = axes[: max(1, panel.n_axes // 2)] if panel.n_axes > 1 else []
+            for ax in top:
+                ax.set_xlabel("")  # shared time axis: label only the bottom row
             written.append(_save(fig, out_dir / panel.file))
         else:
             plt.close(fig)
             logger.warning("Fig. 5 %s: no run has the data, %s not written", panel.tag, panel.file)
 
     # All panels together: a b c / d-force d-torque e.
-    fig, grid = plt.subplots(2, 3, figsize=(15.0, 8.0))
+    fig = plt.figure(figsize=(15.0, 8.0))
+    gs = fig.add_gridspec(2, 3)
+    d_force = gs[1, 0].subgridspec(2, 1, hspace=0.05)
+    d_torque = gs[1, 1].subgridspec(2, 1, hspace=0.05)
     cells = {
-        "a": [grid[0, 0]],
-        "b": [grid[0, 1]],
-        "c": [grid[0, 2]],
-        "d": [grid[1, 0], grid[1, 1]],
-        "e": [grid[1, 2]],
+        "a": [fig.add_subplot(gs[0, 0])],
+        "b": [fig.add_subplot(gs[0, 1])],
+        "c": [fig.add_subplot(gs[0, 2])],
+        "d": [
+            fig.add_subplot(d_force[0]),
+            fig.add_subplot(d_torque[0]),
+            fig.add_subplot(d_force[1]),
+            fig.add_subplot(d_torque[1]),
+        ],
+        "e": [fig.add_subplot(gs[1, 2])],
     }
     any_drawn = False
     for panel in _FIG5_PANELS:
@@ -507,32 +553,66 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
 # --------------------------------------------------------------------------- energy, loop time
 
 
-def plot_energy(traj: Trajectories, out_dir: Path) -> Path:
-    """Desired energy ``H_d`` (J) per run against time (s), log-y: Theorem 1.
+def energy_rises(H_d: np.ndarray, injected: np.ndarray, rel_tol: float = 1e-9) -> int:
+    """Rows where ``H_d[k+1] - H_d[k] > injected[k+1]`` by more than ``rel_tol`` of the
+    largest ``|H_d|`` (at least 1 J): the hybrid inequality's failures (pose mode:
+    ``injected = 0``, Theorem 1's)."""
+    hd = np.asarray(H_d, dtype=float)
+    inj = np.asarray(injected, dtype=float)
+    tol = rel_tol * max(1.0, float(np.nanmax(np.abs(hd))))
+    return int(np.sum(np.diff(hd) - inj[1:] > tol))
 
-    Along the closed loop ``H_d`` should never increase. Non-positive samples are left
-    as gaps on the log axis. Writes ``energy_H_d.png``; raises
-    :class:`MissingDataError` if no run has ``N_H_d``.
+
+def plot_energy(traj: Trajectories, out_dir: Path) -> Path:
+    """Desired energy ``H_d`` (J) per run against time (s), log-y, and the energy injected.
+
+    ``N_H_d`` is ``H_d`` against the target the law uses: the taught pose (pose mode;
+    Theorem 1: non-increasing) or, in hybrid mode, the target estimate ``g_hat``, whose
+    updates inject ``N_energy_injected`` (J per row). The hybrid inequality is
+    ``N_H_d[k+1] - N_H_d[k] <= N_energy_injected[k+1]``; a label counts the rows where it
+    fails by more than 1e-9 of the run's largest ``H_d``. Where any run has
+    ``N_energy_injected``, a second axis shows its running sum and ``N_H_d_taught``
+    (against the taught pose) is drawn thin and dotted. Non-positive samples are gaps on
+    the log axis. Writes ``energy_H_d.png``; raises :class:`MissingDataError` if no run
+    has ``N_H_d``.
     """
     plt = _pyplot()
     names = run_names(traj)
     colours = _colours(names)
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    hybrid = any(f"{n}_energy_injected" in traj for n in names)
+    if hybrid:
+        fig, (ax, ax_inj) = plt.subplots(2, 1, figsize=(6.5, 6.0), sharex=True)
+    else:
+        fig, ax = plt.subplots(figsize=(6.0, 4.0))
     drawn = False
     for name in names:
         s = _series(traj, name, "H_d", "energy H_d")
         if s is None:
             continue
         t, hd = s
-        rises = int(np.sum(np.diff(hd) > 1e-9 * max(1.0, float(np.nanmax(np.abs(hd))))))
+        inj = _get(traj, f"{name}_energy_injected")
+        budget = np.zeros(len(hd)) if inj is None else np.asarray(inj, dtype=float)[: len(hd)]
+        if len(budget) != len(hd):
+            budget = np.zeros(len(hd))
+        rises = energy_rises(hd, budget)
         label = name if rises == 0 else f"{name} ({rises} rises)"
         ax.plot(t, _positive_for_log(hd), color=colours[name], label=label, lw=1.6)
+        if hybrid:
+            taught = _series(traj, name, "H_d_taught", "energy H_d", warn=False)
+            if taught is not None and inj is not None:
+                ax.plot(taught[0], _positive_for_log(taught[1]), color=colours[name], ls=":", lw=1.0)
+            ax_inj.plot(t, np.cumsum(budget), color=colours[name], label=name, lw=1.4)
         drawn = True
     if not drawn:
         plt.close(fig)
         raise MissingDataError("energy: no run has H_d")
     ax.set_yscale("log")
-    _style(ax, "H_d (J)", "desired energy H_d (Theorem 1: non-increasing)")
+    if hybrid:
+        _style(ax, "H_d (J)", "H_d against the target in use (dotted: against the taught pose)")
+        ax.set_xlabel("")
+        _style(ax_inj, "energy injected (J)", "running sum of the energy injected by target updates")
+    else:
+        _style(ax, "H_d (J)", "desired energy H_d (Theorem 1: non-increasing)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return _save(fig, out_dir / "energy_H_d.png")
