@@ -86,6 +86,8 @@ class ImageServoSettings:
         target_rate_translation: (m/s) hybrid: the target estimate moves at most this fast.
         target_rate_rotation: (rad/s) the same for rotation.
         trust_translation: (m) largest correction accepted (hybrid) or applied per frame (image).
+            The default 5 cm, 5 deg is where one solve was measured to still remove >= 70 %
+            of a known camera motion in every direction tried on the paper scene (README).
         trust_rotation: (rad) the same for rotation.
         image: measure and solver settings.
     """
@@ -93,8 +95,8 @@ class ImageServoSettings:
     mode: str = "hybrid"
     ot_update: str = "every_frame"
     horizon: float = 0.5
-    trust_translation: float = 0.08
-    trust_rotation: float = float(np.radians(8.0))
+    trust_translation: float = 0.05
+    trust_rotation: float = float(np.radians(5.0))
     target_rate_translation: float = 0.05
     target_rate_rotation: float = float(np.radians(5.0))
     image: ImageTermSettings = field(default_factory=ImageTermSettings)

@@ -70,8 +70,8 @@ class ControllerSettings:
     limits: SpeedLimits = field(default_factory=SpeedLimits)
     ot_update: str = "every_frame"
     horizon: float = 0.5
-    trust_translation: float = 0.08
-    trust_rotation_deg: float = 8.0
+    trust_translation: float = 0.05
+    trust_rotation_deg: float = 5.0
     target_rate_translation: float = 0.05
     target_rate_rotation_deg: float = 5.0
 
@@ -256,14 +256,15 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
         limits=limits,
         ot_update=ot_update,
         horizon=_number(t.get("horizon", 0.5), w + "horizon"),
-        trust_translation=_number(t.get("trust_translation", 0.08), w + "trust_translation"),
-        trust_rotation_deg=_number(t.get("trust_rotation_deg", 8.0), w + "trust_rotation_deg"),
-        target_rate_translation=_number(
-            t.get("target_rate_translation", 0.05), w + "target_rate_translation"
-        ),
-        target_rate_rotation_deg=_number(
-            t.get("target_rate_rotation_deg", 5.0), w + "target_rate_rotation_deg"
-        ),
+        **{
+            k: _number(t.get(k, getattr(ControllerSettings, k)), w + k)
+            for k in (
+                "trust_translation",
+                "trust_rotation_deg",
+                "target_rate_translation",
+                "target_rate_rotation_deg",
+            )
+        },
     )
 
 

@@ -9,9 +9,12 @@ Drives:
   clipped to the actuator limits;
 * ``velocity``: the xArm's Cartesian velocity mode. The same law drives an
   internal reference model of the closed-loop task-space dynamics,
-  ``Mt xi_dot = -p^x xi - e(g, g*) - K_d xi (+ u_DC)`` (gravity is the arm's
-  own business in this mode), integrated semi-implicitly at the servo
-  period; its twist is sent as the command, scaled down uniformly so that
+  ``Mt xi_dot + 1/2 Mt_dot xi = -p^x xi - e(g, g*) - K_d xi (+ u_DC)`` (gravity is
+  the arm's own business in this mode; the ``Mt_dot`` term, a backward difference
+  over the servo period, makes the model's ``H_d = 1/2 xi^T Mt xi + V`` obey
+  Theorem 1: ``dH_d/dt = -xi^T K_d xi`` while the arm follows the twist),
+  integrated semi-implicitly at the servo period; its twist is sent as the
+  command, scaled down uniformly so that
   every joint speed ``|J_b^-1 xi|`` and the linear and angular speeds stay
   within the limits (the reference state is clipped too, anti-windup).
 
@@ -61,9 +64,11 @@ class SpeedLimits:
 
 @dataclass(frozen=True)
 class LawState:
-    """Internal state of the law: the reference model's twist (velocity drive)."""
+    """Internal state of the law (velocity drive): the reference model's twist and the
+    task-space mass of the previous step (``None`` before the first step)."""
 
     xi_ref: FloatArray = field(default_factory=lambda: np.zeros(6))
+    Mt_prev: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -192,8 +197,12 @@ class ServoLaw:
         else:
             u_es = np.zeros(6)
         u_di = -g.Kd @ xi
-        # semi-implicit: (Mt + dt Kd) xi+ = Mt xi + dt (-p^x xi - e + u_DC)
-        rhs = Mt @ xi + self.dt * (u_es + dc)
+        # semi-implicit, with the rate of change of Mt (issue 9): the reference model is
+        # Mt xi' + 1/2 Mt' xi = -p^x xi - e - Kd xi (+ u_DC), so that d/dt 1/2 xi^T Mt xi
+        # = -xi^T Kd xi - <e, xi> (+ <u_DC, xi>) exactly; with a backward difference of Mt:
+        # (Mt + dt Kd) xi+ = 1/2 (Mt + Mt_prev) xi + dt (-p^x xi - e + u_DC)
+        Mt_prev = Mt if state.Mt_prev is None else state.Mt_prev
+        rhs = 0.5 * (Mt + Mt_prev) @ xi + self.dt * (u_es + dc)
         xi_new = np.asarray(np.linalg.solve(Mt + self.dt * g.Kd, rhs), dtype=np.float64)
         fallback = not np.all(np.isfinite(xi_new))
         if fallback:
@@ -216,7 +225,7 @@ class ServoLaw:
             saturated=scale < 1.0,
             safe_fallback=fallback,
         )
-        return cmd, LawState(twist)
+        return cmd, LawState(twist, Mt)
 
     def _speed_scale(self, xi: FloatArray, J_inv: FloatArray) -> float:
         lim = self.limits

@@ -1,0 +1,66 @@
+"""The hybrid trust region lies inside the measured one-solve contraction range (issue 9)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from tests.transport.test_image_error import Scene, _removed
+
+from geoservo.image_term import ImageServoSettings
+from geoservo.lie import SE3, SO3
+from geoservo.scenario import ControllerSettings
+from geoservo.transport.image_error import estimate_image_error
+
+pytestmark = pytest.mark.slow
+
+#: unit directions (translation, rotation axis) of the camera motions tried
+DIRECTIONS = [
+    ([1, 0, 0], [0, -1, 0]),
+    ([1, 0, 0], [0, 1, 0]),
+    ([0, -1, 0], [1, 0, 0]),
+    ([0, 0, 1], [0, 0, 1]),
+    ([0, 0, -1], [0, 0, -1]),
+    (list(np.array([1, -1, 1]) / np.sqrt(3)), list(np.array([1, 1, 1]) / np.sqrt(3))),
+    ([0, 1, 0], [-1, 0, 0]),
+    ([-1, 0, 0], [0, 1, 0]),
+]
+
+
+@pytest.fixture(scope="module")
+def scene() -> Iterator[Scene]:
+    s = Scene()
+    yield s
+    s.sim.close()
+
+
+def test_default_trust_region_is_one_home() -> None:
+    c, s = ControllerSettings(), ImageServoSettings()
+    assert c.trust_translation == s.trust_translation
+    assert np.radians(c.trust_rotation_deg) == pytest.approx(s.trust_rotation)
+
+
+def test_one_solve_contracts_out_to_the_trust_radius(scene: Scene) -> None:
+    """At the edge of the default trust region (both limits at once), every direction:
+    one solve removes >= 70 % of the translation and of the rotation (the SPEC's bar)."""
+    s = ImageServoSettings()
+    settings, target = scene.prepared("grid")
+    for d_t, d_w in DIRECTIONS:
+        delta = SE3.from_rt(
+            SO3.exp(s.trust_rotation * np.asarray(d_w)).matrix, s.trust_translation * np.asarray(d_t)
+        )
+        err = estimate_image_error(scene.seen_after(delta), scene.intr, target, settings)
+        tr, rot = _removed(delta, err.F)
+        assert tr >= 70.0 and rot >= 70.0, (d_t, d_w, tr, rot)
+
+
+def test_the_old_radius_was_outside_it(scene: Scene) -> None:
+    """At 8 cm, 8 deg (the radius before issue 9) some direction is no longer a 70 % contraction."""
+    settings, target = scene.prepared("grid")
+    worst = 100.0
+    for d_t, d_w in DIRECTIONS:
+        delta = SE3.from_rt(SO3.exp(np.radians(8.0) * np.asarray(d_w)).matrix, 0.08 * np.asarray(d_t))
+        err = estimate_image_error(scene.seen_after(delta), scene.intr, target, settings)
+        worst = min(worst, *_removed(delta, err.F))
+    assert worst < 70.0
