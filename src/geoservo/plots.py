@@ -337,8 +337,8 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
     # All panels together: a b c / d-force d-torque e.
     fig = plt.figure(figsize=(15.0, 8.0))
     gs = fig.add_gridspec(2, 3)
-    d_force = gs[1, 0].subgridspec(2, 1, hspace=0.05)
-    d_torque = gs[1, 1].subgridspec(2, 1, hspace=0.05)
+    d_force = gs[1, 0].subgridspec(2, 1, hspace=0.6)
+    d_torque = gs[1, 1].subgridspec(2, 1, hspace=0.6)
     cells = {
         "a": [fig.add_subplot(gs[0, 0])],
         "b": [fig.add_subplot(gs[0, 1])],
