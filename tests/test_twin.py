@@ -301,3 +301,37 @@ def test_example_scenario(capsys: pytest.CaptureFixture[str], tmp_path: Path) ->
     else:
         line = _cli_line(EXAMPLE, tmp_path, capsys)
         assert "scene.from_depth" in line and "not found" in line
+
+
+@pytest.mark.slow
+def test_teach_and_servo_rehearse_on_the_twin(
+    reference_frame: Path,
+    recorded: tuple[np.ndarray, np.ndarray],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``geoservo teach`` / ``servo`` with a twin scenario see the recorded scene."""
+    depth_rec, q = recorded
+    f = tmp_path / "twin.toml"
+    f.write_text(_toml(reference_frame, q))
+    taught = tmp_path / "taught.npz"
+    qs = [repr(float(x)) for x in q]
+    assert main(["teach", "--arm", "sim", "--camera", "sim", "--scenario", str(f), "--out", str(taught)]) == 0
+    tf = load_target(taught)
+    intr = CameraIntrinsics()
+    had, got = valid_mask(depth_rec, intr), tf.depth_m > 0
+    assert not np.any(got & ~had)
+    assert np.median(np.abs(tf.depth_m[had & got] - depth_rec[had & got])) < 2e-3
+    out = tmp_path / "servo"
+    argv = ["servo", "--arm", "sim", "--camera", "sim", "--target", str(taught), "--scenario", str(f)]
+    argv += ["--mode", "hybrid", "--max-time", "0.5", "--out", str(out), "--no-figures", "-q", "--start", *qs]
+    main(argv)
+    capsys.readouterr()
+    with np.load(out / "trajectories.npz") as traj:
+        first = traj["servo_depth"][0]
+        accepted = traj["servo_image_accepted"]
+    # the servo's camera renders the twin: at the taught pose it sees the taught frame again
+    both = (first > 0) & got
+    assert both.sum() > 0.9 * got.sum()
+    assert np.median(np.abs(first[both] - tf.depth_m[both])) < 1e-3
+    assert accepted.any()  # and the image term accepts estimates on it
