@@ -176,7 +176,11 @@ class ImageTerm:
             return ImageFrameInfo(accepted=self.estimate is not None)
         t0 = time.perf_counter()
         T_base_cam = T_base_flange @ self.T_flange_cam
-        prior = None if self._target_cam is None else self._target_cam.inverse() @ T_base_cam
+        # the prior of the estimate: the last accepted estimate, else (hybrid) the taught pose
+        target_cam = self._target_cam
+        if target_cam is None and self.taught is not None:
+            target_cam = self.taught @ self.T_flange_cam
+        prior = None if target_cam is None else target_cam.inverse() @ T_base_cam
         try:
             err = estimate_image_error(
                 depth_m, intrinsics, self.target, self.settings.image, init=self._potentials,

@@ -77,7 +77,7 @@ log = logging.getLogger(__name__)
 #: entropic regularisation per measure kind: cloud in m^2; grid in (1/cols)^2 cost units,
 #: where the default scales with the resolution (``GRID_EPSILON_CELLS2 / cols^2``: the same
 #: blur of ~1.8 cells at any resolution; 2e-3 at 40 columns, 5e-4 at 80)
-DEFAULT_EPSILON = {"grid": 2e-3, "cloud": 1e-4}
+DEFAULT_EPSILON = {"grid": 2e-3, "cloud": 4e-4}
 GRID_EPSILON_CELLS2 = 3.2
 #: marginal relaxation per measure kind (masses are normalised: the target has mass 1)
 DEFAULT_TAU = {"grid": 1.0, "cloud": 1.0}
@@ -128,13 +128,13 @@ class ImageTermSettings:
         for name in ("refinements", "prior_refinements"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"transport.{name} must be an integer >= 1, got {v!r}")
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if not (np.isfinite(self.covisible_margin) and self.covisible_margin >= 0):
-            raise ValueError(f"transport.covisible_margin must be >= 0 cells, got {self.covisible_margin}")
+            raise ValueError(f"covisible_margin must be >= 0 cells, got {self.covisible_margin}")
         if not self.band_softness > 0:
-            raise ValueError(f"transport.band_softness must be > 0 m, got {self.band_softness}")
+            raise ValueError(f"band_softness must be > 0 m, got {self.band_softness}")
         if not self.depth_weight >= 0:
-            raise ValueError(f"transport.depth_weight must be >= 0, got {self.depth_weight}")
+            raise ValueError(f"depth_weight must be >= 0, got {self.depth_weight}")
 
     @property
     def kind(self) -> str:
@@ -288,6 +288,7 @@ def prepare_target(
             tol=s.tol, max_iter=s.max_iter,
         )  # fmt: skip
         T_row, T_col, _ = res.barycentric_map()
+        warm = (np.asarray(res.f), np.asarray(res.g))
         blur = np.stack([
             np.where(valid, T_row - np.arange(rows)[:, None], 0.0),
             np.where(valid, T_col - np.arange(cols)[None, :], 0.0),
@@ -299,6 +300,9 @@ def prepare_target(
         )  # fmt: skip
         T, _ = cres.barycentric_map()
         blur = T - meas.points
+        f_img = np.zeros(meas.mass.shape)
+        f_img[meas.cells[:, 0], meas.cells[:, 1]] = cres.f
+        warm = (f_img, np.asarray(cres.g))
     target = TargetMeasure(
         intrinsics=intrinsics,
         band=band,
@@ -313,7 +317,7 @@ def prepare_target(
         edge_cols=np.asarray(g_cols, dtype=np.float64),
         blur=np.asarray(blur, dtype=np.float64),
     )
-    bias = _refine(meas, target, s, SE3.identity(), 1, None).F
+    bias = _refine(meas, target, s, SE3.identity(), 1, warm).F
     if not np.all(np.isfinite(bias.matrix)):
         bias = SE3.identity()
     return dataclasses.replace(target, bias_inverse=bias.inverse())
@@ -620,10 +624,14 @@ def _refine(
         a = np.nan_to_num(mass_c * wc * k)
         b = tgt.weights * wt * k
         if not (a.sum() > 0 and b.sum() > 0):
-            raise EmptyMeasureError(
-                "no part of the region of interest is seen in both the current and the taught "
-                "view (under the current estimate); bring the feature into view"
-            )
+            if step is None:
+                raise EmptyMeasureError(
+                    "no part of the region of interest is seen in both the current and the "
+                    "taught view (under the prior estimate); bring the feature into view"
+                )
+            # the estimate left the co-visible range: keep the last one, flagged
+            converged = False
+            break
         a = a * (b.sum() / a.sum())
         if s.kind == "grid":
             step = _grid_step(Xp, rr, cc, a, b, target, s, init)
@@ -651,8 +659,7 @@ def _refine(
         if not np.all(np.isfinite(dF.matrix)):
             break
         F = target.bias_inverse @ dF @ F
-    if step is None:
-        raise EmptyMeasureError("no co-visible mass")
+    assert step is not None  # the first pass either ran or raised
     w_map = np.where(np.all(np.isfinite(step.Y), axis=1), wc * valid_frac, 0.0)
     return ImageError(
         F=F,
