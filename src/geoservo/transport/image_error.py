@@ -613,6 +613,7 @@ def _refine(
     converged = True
     step: _Step | None = None
     wc = np.zeros(len(X))
+    done = 0
     for _ in range(n):
         Xp = F.apply(X)
         rr, cc = _project_cells(ci, Xp)
@@ -638,6 +639,7 @@ def _refine(
         else:
             step = _cloud_step(Xp, rr, cc, a, b, target, s, init, cells)
         init = step.potentials
+        done += 1
         iterations += step.iterations
         converged &= step.converged
         Y = step.Y
@@ -672,7 +674,7 @@ def _refine(
         target_mass=step.target_mass,
         solve_ms=1e3 * (time.perf_counter() - t0),
         kind=s.kind,
-        refinements=n,
+        refinements=done,
         source_cells=cells.astype(np.float64),
         image_cells=step.image_cells,
         map_weights=np.asarray(w_map, dtype=np.float64),
