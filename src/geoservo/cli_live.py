@@ -6,8 +6,12 @@ function takes the parsed arguments and returns the exit code:
 - ``teach``: 0 written, 2 bad input (one line ``geoservo: error: ...`` on stderr),
   1 a hardware failure.
 - ``servo``: 0 converged, 1 not converged (or stopped by a hardware / safety
-  failure, reported in one line), 2 bad input, 130 interrupted (Ctrl-C; the arm
-  is stopped and disconnected and the partial results are written).
+  failure, reported in one line naming the cause), 2 bad input, 130
+  interrupted (Ctrl-C) and 143 terminated (SIGTERM): the arm is stopped and
+  disconnected and the partial results are written.
+
+Safety flags (``--max-speed``, ``--workspace``, ``--tcp-offset``, ...) override
+the target file's and the scenario's ``[safety]`` settings, and only when given.
 
 The status line (one per camera frame) goes to stderr; the result table and the
 list of files written go to stdout.
@@ -50,6 +54,100 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+def _add_tool_flags(p: Any) -> None:
+    p.add_argument(
+        "--tcp-offset",
+        type=float,
+        nargs=6,
+        metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
+        default=None,
+        help="TCP offset to write to the xArm, x y z (m) roll pitch yaw (rad) (safety.tcp_offset; "
+        "default: keep the controller's)",
+    )
+    p.add_argument(
+        "--payload",
+        type=float,
+        default=None,
+        metavar="KG",
+        help="payload to write to the xArm, kg (safety.payload_kg; default: keep the controller's)",
+    )
+    p.add_argument(
+        "--payload-com",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        default=None,
+        help="payload centre of mass in the flange frame, m (safety.payload_com)",
+    )
+    p.add_argument(
+        "--workspace",
+        type=float,
+        nargs=6,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        default=None,
+        help="box in the base frame (m) the flange and camera must stay in "
+        "(safety.workspace_lower / workspace_upper)",
+    )
+
+
+def _add_safety_flags(p: Any) -> None:
+    _add_tool_flags(p)
+    flags = (
+        ("--max-speed", "linear_speed_limit", "M/S", "flange linear speed limit, m/s"),
+        ("--max-angular-speed", "angular_speed_limit", "RAD/S", "flange angular speed limit, rad/s"),
+        ("--max-joint-speed", "joint_speed_limit", "RAD/S", "per-joint speed limit, rad/s"),
+        ("--max-accel", "linear_accel_limit", "M/S2", "linear acceleration limit, m/s^2"),
+        ("--max-angular-accel", "angular_accel_limit", "RAD/S2", "angular acceleration limit, rad/s^2"),
+        ("--command-rate", "command_rate_hz", "HZ", "rate the xArm is read and commanded at, Hz"),
+        ("--call-timeout", "call_timeout_s", "S", "an SDK call slower than this is a dead link, s"),
+    )
+    for flag, key, metavar, text in flags:
+        p.add_argument(
+            flag, dest=key, type=float, default=None, metavar=metavar, help=f"{text} (safety.{key})"
+        )
+    p.add_argument(
+        "--collision-sensitivity",
+        type=int,
+        default=None,
+        metavar="N",
+        help="xArm collision sensitivity 0-5 to set for the run (safety.collision_sensitivity)",
+    )
+    p.add_argument(
+        "--no-reduced-mode",
+        dest="reduced_mode",
+        action="store_const",
+        const=False,
+        default=None,
+        help="do not set the controller's reduced mode (safety.reduced_mode)",
+    )
+
+
+def _safety_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``[safety]`` keys given on the command line (``None``: not given)."""
+    out: dict[str, Any] = {
+        "tcp_offset": None if args.tcp_offset is None else tuple(args.tcp_offset),
+        "payload_kg": args.payload,
+        "payload_com": None if args.payload_com is None else tuple(args.payload_com),
+    }
+    if args.workspace is not None:
+        out["workspace_lower"] = tuple(args.workspace[:3])
+        out["workspace_upper"] = tuple(args.workspace[3:])
+    for key in (
+        "linear_speed_limit",
+        "angular_speed_limit",
+        "joint_speed_limit",
+        "linear_accel_limit",
+        "angular_accel_limit",
+        "command_rate_hz",
+        "call_timeout_s",
+        "collision_sensitivity",
+        "reduced_mode",
+    ):
+        if hasattr(args, key):
+            out[key] = getattr(args, key)
+    return out
+
+
 def _hooks(kwargs: dict[str, Any]) -> Any:
     from geoservo.live import Hooks
 
@@ -70,6 +168,7 @@ def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
         scenario=args.scenario,
         hand_eye=None if args.hand_eye is None else tuple(args.hand_eye),
         warmup=args.warmup,
+        safety=_safety_flags(args),
     )
     try:
         result = teach_live(opts, _hooks(kwargs))
@@ -124,6 +223,8 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         scenario=args.scenario,
         figures=not args.no_figures,
         name=args.name,
+        clear_errors=args.clear_errors,
+        safety=_safety_flags(args),
     )
     try:
         outcome = servo_live(opts, _hooks(kwargs), on_status=_status_printer(args.quiet))
@@ -142,12 +243,18 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         + "\n"
     )
     if outcome.interrupted:
-        sys.stderr.write("geoservo: interrupted; the arm was stopped and disconnected\n")
-        return 130
+        sig = outcome.signal or "SIGINT"
+        sys.stderr.write(f"geoservo: interrupted ({sig}); the arm was stopped and disconnected\n")
+        return 143 if sig == "SIGTERM" else 130
     if outcome.error is not None:
+        moved = bool(outcome.content.get("runs"))
+        beside = ""
+        if outcome.stop_failures and outcome.stop_failures[0] is not outcome.error:
+            beside = f"; while stopping: {_one_line(outcome.stop_failures[0])}"
         sys.stderr.write(
-            f"geoservo: error: {type(outcome.error).__name__}: {_one_line(outcome.error)} "
-            "(the arm was stopped)\n"
+            f"geoservo: error: {type(outcome.error).__name__}: {_one_line(outcome.error)}{beside} "
+            + ("(the arm was stopped)" if moved else "(nothing was moved)")
+            + "\n"
         )
         return 1
     return 0 if outcome.converged else 1
@@ -199,6 +306,7 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="depth frames to discard before the one kept (default: 30 for realsense, else 0)",
     )
+    _add_tool_flags(t)
     t.set_defaults(func=cmd_teach)
 
     s = subparsers.add_parser(
@@ -252,8 +360,15 @@ def register(subparsers: Any) -> None:
     s.add_argument(
         "--dry-run",
         action="store_true",
-        help="connect and read the arm, but only log the motion commands (stop is still sent)",
+        help="connect and read the arm, and log the commands it would send with their safety "
+        "verdicts; changes no mode, state, error, TCP offset or payload and sends no motion",
     )
+    s.add_argument(
+        "--clear-errors",
+        action="store_true",
+        help="clear an error / warning the xArm reports at start (default: refuse to start)",
+    )
+    _add_safety_flags(s)
     s.add_argument(
         "--scenario",
         type=Path,

@@ -49,9 +49,12 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -62,10 +65,10 @@ from numpy.typing import ArrayLike, NDArray
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
 from geoservo.experiment import build_image_term, build_law, loop_settings, place_feature
 from geoservo.hardware.errors import RecordingError
-from geoservo.hardware.guarded import GuardedArm
+from geoservo.hardware.guarded import DecimatedArm, GuardedArm, check_startup_pose
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
 from geoservo.hardware.replay import ReplayCamera, save_recording
-from geoservo.hardware.safety import SafetyConfig
+from geoservo.hardware.safety import SafetyConfig, safety_config
 from geoservo.lie import SE3
 from geoservo.results import summary, write_summary, write_trajectories
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
@@ -82,8 +85,12 @@ CameraKind = Literal["sim", "realsense", "replay"]
 TARGET_DEPTH_SCALE = 0.001
 #: Frames ``teach`` discards from a RealSense before keeping one (about 1 s at 30 fps).
 REALSENSE_WARMUP = 30
+#: Longest wait for a RealSense frame, ms.
+REALSENSE_TIMEOUT_MS = 1000.0
 #: Depth frames per file of a recording written by ``servo --record``.
 RECORD_CHUNK = 64
+#: Prefix of the ``[safety]`` settings stored in a target file (``safety_tcp_offset``, ...).
+TARGET_SAFETY_PREFIX = "safety_"
 
 
 class TargetFileError(ScenarioError):
@@ -149,6 +156,8 @@ class TargetFile:
         depth_m: (H, W) target depth map, m (0 = no reading).
         intrinsics: the stored intrinsics, or ``None``.
         T_flange_cam: (4, 4) stored hand-eye transform, or ``None``.
+        safety: ``[safety]`` settings stored with the target (keys
+            ``safety_<key>``, e.g. ``safety_tcp_offset``, ``safety_workspace_lower``).
     """
 
     path: Path
@@ -157,6 +166,7 @@ class TargetFile:
     depth_m: FloatArray
     intrinsics: CameraIntrinsics | None = None
     T_flange_cam: FloatArray | None = None
+    safety: dict[str, Any] = field(default_factory=dict)
 
     def target_pose(self) -> SE3:
         """The pose as an :class:`SE3`, rotation projected onto SO(3) (rounded files)."""
@@ -232,7 +242,16 @@ def load_target(path: str | Path) -> TargetFile:
             hand_eye = np.asarray(data["T_flange_cam"], dtype=np.float64)
             if hand_eye.shape != (4, 4):
                 raise TargetFileError(f"{p}: key 'T_flange_cam' must be (4, 4), got shape {hand_eye.shape}")
-    return TargetFile(p, pose, q, depth, intr, hand_eye)
+        stored: dict[str, Any] = {}
+        for key in data.files:
+            if key.startswith(TARGET_SAFETY_PREFIX):
+                value = np.asarray(data[key])
+                stored[key[len(TARGET_SAFETY_PREFIX) :]] = value.item() if value.ndim == 0 else value.tolist()
+        try:
+            safety_config(stored, where=f"{p}: safety")
+        except ValueError as exc:
+            raise TargetFileError(str(exc)) from exc
+    return TargetFile(p, pose, q, depth, intr, hand_eye, stored)
 
 
 def depth_to_z16(depth_m: ArrayLike, depth_scale: float = TARGET_DEPTH_SCALE) -> NDArray[np.uint16]:
@@ -255,8 +274,12 @@ def write_target(
     intrinsics: CameraIntrinsics,
     T_flange_cam: ArrayLike,
     timestamp: float | None = None,
+    safety: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a target file atomically (temporary file in the same folder, then rename).
+
+    ``safety`` settings given (``None`` values skipped) are stored as
+    ``safety_<key>``; ``servo`` applies them over the scenario's ``[safety]``.
 
     Returns:
         The path written (``path`` as given; no suffix is added).
@@ -280,6 +303,9 @@ def write_target(
         "T_flange_cam": np.asarray(T_flange_cam, dtype=np.float64).reshape(4, 4),
         "timestamp": float(time.time() if timestamp is None else timestamp),
     }
+    for key, value in (safety or {}).items():
+        if value is not None:
+            arrays[TARGET_SAFETY_PREFIX + key] = np.asarray(value)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
@@ -305,12 +331,15 @@ class Hooks:
         rs_module: a stand-in ``pyrealsense2`` module (default: the real one).
         xarm_sleep: the xArm backend's sleep (its settle pauses on connect).
         on_frame: called after the status callback on every camera frame, ``(k, run)``.
+        pacer: the real arm's loop pacer (default :class:`RealTimePacer`); its
+            ``now`` is also the clock of the safety layer and the backend.
     """
 
     api_factory: Callable[..., Any] | None = None
     rs_module: Any = None
     xarm_sleep: Callable[[float], None] = time.sleep
     on_frame: Callable[[int, RunLog], None] | None = None
+    pacer: Pacer | None = None
 
 
 def make_arm(
@@ -319,8 +348,17 @@ def make_arm(
     api_factory: Callable[..., Any] | None = None,
     *,
     sleep: Callable[[float], None] = time.sleep,
-) -> Arm:
+    safety: SafetyConfig | None = None,
+    joint_limits: tuple[ArrayLike, ArrayLike] | None = None,
+    clear_errors: bool = False,
+    dry_run: bool = False,
+    clock: Callable[[], float] = time.monotonic,
+) -> Any:
     """The real arm backend (``kind="xarm"``): :class:`XArmBackend` at ``ip``.
+
+    ``dry_run`` connects read-only (no mode, state, error, TCP offset, payload
+    or reduced-mode change); ``clear_errors`` clears an error present at start
+    (else connect refuses).
 
     Raises:
         LiveInputError: no ``ip``, or ``kind`` is not ``"xarm"`` (the simulated
@@ -334,10 +372,60 @@ def make_arm(
     from geoservo.hardware.xarm import XArmBackend, XArmConfig
 
     try:
-        config = XArmConfig(ip=ip)
+        config = XArmConfig(ip=ip, clear_errors=clear_errors, dry_run=dry_run)
     except ValueError as exc:
         raise LiveInputError(f"--ip: {exc}") from exc
-    return XArmBackend(config, api_factory, sleep=sleep)
+    return XArmBackend(
+        config, api_factory, safety=safety, joint_limits=joint_limits, clock=clock, sleep=sleep
+    )
+
+
+def resolve_safety(scenario: Scenario, target: TargetFile | None, flags: Mapping[str, Any]) -> SafetyConfig:
+    """The ``[safety]`` settings of a run: defaults < scenario < target file < CLI flags.
+
+    A flag whose value is ``None`` was not given and overrides nothing.
+
+    Raises:
+        LiveInputError: a flag value is invalid (the message names it).
+    """
+    cfg = scenario.safety
+    if target is not None and target.safety:
+        cfg = safety_config(target.safety, cfg, where=f"{target.path}: safety")
+    given = {k: v for k, v in flags.items() if v is not None}
+    try:
+        return safety_config(given, cfg, where="command line")
+    except ValueError as exc:
+        raise LiveInputError(str(exc)) from exc
+
+
+def _startup_check(backend: Any, fk: Callable[[FloatArray], FloatArray], safety: SafetyConfig) -> float:
+    """Refuse when the model's TCP (FK x the TCP offset) and ``get_position`` disagree."""
+    js = backend.read_joint_state()
+    T_model = fk(js.q) @ backend.T_flange_tcp
+    gap = check_startup_pose(T_model, backend.tcp_pose(), safety.fk_tolerance_m)
+    log.info("startup check: model FK and controller TCP agree within %.2f mm", 1e3 * gap)
+    return gap
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into an exception in the main thread so the arm is stopped."""
+
+
+@contextmanager
+def _sigterm_stops() -> Iterator[None]:
+    """While active, SIGTERM raises :class:`Terminated` (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated("SIGTERM")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def make_camera(
@@ -346,6 +434,7 @@ def make_camera(
     sim: Any = None,
     loop: bool = True,
     rs_module: Any = None,
+    depth_timeout_ms: float | None = None,
 ) -> DepthCamera:
     """The depth camera of ``spec``.
 
@@ -354,6 +443,8 @@ def make_camera(
         sim: the :class:`~geoservo.sim.simulator.Simulator` (``spec.kind == "sim"``).
         loop: a replay starts again after its last frame.
         rs_module: stand-in ``pyrealsense2`` module (tests).
+        depth_timeout_ms: a RealSense waits at most this long for a frame (and
+            at most :data:`REALSENSE_TIMEOUT_MS`), so a stalled camera ends the run.
 
     Raises:
         LiveInputError: a sim camera without a simulator, or an unreadable replay.
@@ -368,7 +459,10 @@ def make_camera(
     if spec.kind == "realsense":
         from geoservo.hardware.realsense import RealSenseCamera, RealSenseConfig
 
-        return RealSenseCamera(RealSenseConfig(), rs_module=rs_module)
+        timeout = (
+            REALSENSE_TIMEOUT_MS if depth_timeout_ms is None else min(REALSENSE_TIMEOUT_MS, depth_timeout_ms)
+        )
+        return RealSenseCamera(RealSenseConfig(timeout_ms=max(1, int(timeout))), rs_module=rs_module)
     try:
         return ReplayCamera(list(spec.paths), loop=loop)
     except (OSError, RecordingError, ValueError) as exc:
@@ -505,6 +599,8 @@ class TeachOptions:
         warmup: depth frames to read and discard before the one kept; ``None``:
             :data:`REALSENSE_WARMUP` for a RealSense (its auto-exposure and
             temporal filter settle), 0 otherwise.
+        safety: ``[safety]`` settings from the command line (``None``: not given);
+            the given ones are stored in the target file for ``servo``.
     """
 
     out: Path
@@ -515,6 +611,7 @@ class TeachOptions:
     scenario: Path | None = None
     hand_eye: tuple[float, ...] | None = None
     warmup: int | None = None
+    safety: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -534,7 +631,10 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
     The flange pose is the controller model's forward kinematics of the joint
     angles read (``ArmModel.build`` of the scenario's model). With
     ``arm="sim"`` the simulated arm is put at rest at ``opts.q`` (default the
-    scenario's target) and the feature placed in front of its camera.
+    scenario's target) and the feature placed in front of its camera. The
+    xArm is connected read-only (it changes nothing on the controller), is
+    refused when it reports an error, and its TCP position must match the
+    model's forward kinematics (:func:`_startup_check`).
 
     Raises:
         ScenarioError (``LiveInputError``, ``TargetFileError``): bad options.
@@ -543,6 +643,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
     """
     hooks = hooks or Hooks()
     scenario = load_scenario(opts.scenario)
+    safety = resolve_safety(scenario, None, opts.safety)
     model = ArmModel.build(scenario.model)
     T_flange_cam = _hand_eye(opts.hand_eye, scenario.camera.T_flange_cam)
     warmup = opts.warmup
@@ -565,9 +666,14 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
         else:
             if opts.q is not None:
                 raise LiveInputError("--q applies to --arm sim only (the real arm is where it is)")
-            arm = make_arm(opts.arm, opts.ip, hooks.api_factory, sleep=hooks.xarm_sleep)
+            arm = make_arm(
+                opts.arm, opts.ip, hooks.api_factory, sleep=hooks.xarm_sleep, safety=safety, dry_run=True
+            )
         camera = make_camera(opts.camera, sim=sim, loop=False, rs_module=hooks.rs_module)
         with camera, arm:
+            if opts.arm == "xarm":
+                kin = model.create_data()
+                _startup_check(arm, lambda q: forward_kinematics(model, kin, q).matrix, safety)
             for _ in range(warmup):
                 camera.read_depth()
             js = arm.read_joint_state()
@@ -581,6 +687,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
             depth_m=frame.depth,
             intrinsics=frame.intrinsics,
             T_flange_cam=T_flange_cam.matrix,
+            safety={k: v for k, v in opts.safety.items() if v is not None},
         )
         log.info("taught target written to %s (q = %s)", path, np.round(q, 6).tolist())
         return TeachResult(path, q, pose, np.asarray(frame.depth), frame.intrinsics)
@@ -612,6 +719,9 @@ class ServoOptions:
         scenario: scenario TOML: gains, rates, tolerances and the simulated world.
         figures: write ``figures/``.
         name: run name (prefix of the trajectory keys).
+        clear_errors: clear an error / warning the xArm reports at start (else refused).
+        safety: ``[safety]`` settings from the command line (``None``: not given),
+            applied over the target file's and the scenario's.
     """
 
     target: Path
@@ -628,6 +738,8 @@ class ServoOptions:
     scenario: Path | None = None
     figures: bool = True
     name: str = "servo"
+    clear_errors: bool = False
+    safety: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -642,8 +754,12 @@ class ServoOutcome:
         content: what ``summary.json`` holds.
         written: files written (summary, trajectories, recording, figures).
         start_q: where the simulated arm started (``None`` for the real arm).
-        error: the failure that ended the run early (hardware, safety), if any.
-        interrupted: the run was stopped by ``KeyboardInterrupt`` (Ctrl-C).
+        error: the failure that ended the run early (hardware, safety), if any:
+            the original cause; a failure while stopping is in ``stop_failures``.
+        interrupted: the run was stopped by ``KeyboardInterrupt`` (Ctrl-C) or SIGTERM.
+        signal: ``"SIGINT"`` or ``"SIGTERM"`` when interrupted.
+        stop_failures: failures while stopping, logged beside ``error``.
+        safety: the resolved safety settings of the run.
     """
 
     run: RunLog | None
@@ -655,6 +771,9 @@ class ServoOutcome:
     error: BaseException | None = None
     interrupted: bool = False
     recording: list[Path] = field(default_factory=list)
+    signal: str | None = None
+    stop_failures: list[BaseException] = field(default_factory=list)
+    safety: SafetyConfig | None = None
 
 
 def check_mode(mode: str) -> None:
@@ -704,10 +823,16 @@ def servo_live(
     """Servo to a target file's pose with Algorithm 1 (:func:`run_servo`), and write the results.
 
     Bad input raises before anything moves. Once connected, a failure of the
-    arm, the camera or the safety layer, and ``KeyboardInterrupt``, end the
-    run with the arm stopped and disconnected; the partial trajectory is
+    arm, the camera or the safety layer, ``KeyboardInterrupt`` and SIGTERM end
+    the run with the arm stopped and disconnected; the partial trajectory is
     written and the failure returned in :attr:`ServoOutcome.error` /
     :attr:`ServoOutcome.interrupted`.
+
+    The real arm: safety settings from :func:`resolve_safety`; the backend
+    connects read-only in a dry run; the model's FK is checked against the
+    controller's TCP position before the first command; the law runs at the
+    scenario's servo rate and the controller is read and commanded at
+    ``safety.command_rate_hz`` (:class:`DecimatedArm`).
 
     Args:
         opts: the options.
@@ -723,6 +848,7 @@ def servo_live(
     scenario = _servo_scenario(opts)
     target_file = load_target(opts.target)
     target = target_file.target_pose()
+    safety = resolve_safety(scenario, target_file, opts.safety)
     model = ArmModel.build(scenario.model)
     law = build_law(scenario, model)
     settings = loop_settings(scenario)
@@ -765,9 +891,22 @@ def servo_live(
         else:
             if opts.start is not None:
                 raise LiveInputError("--start applies to --arm sim only (the real arm starts where it is)")
-            camera = make_camera(opts.camera, loop=True, rs_module=hooks.rs_module)
-            arm = make_arm(opts.arm, opts.ip, hooks.api_factory, sleep=hooks.xarm_sleep)
-            pacer = RealTimePacer()
+            camera = make_camera(
+                opts.camera, loop=True, rs_module=hooks.rs_module, depth_timeout_ms=safety.depth_timeout_ms
+            )
+            pacer = hooks.pacer if hooks.pacer is not None else RealTimePacer()
+            clock = pacer.now
+            arm = make_arm(
+                opts.arm,
+                opts.ip,
+                hooks.api_factory,
+                sleep=hooks.xarm_sleep,
+                safety=safety,
+                joint_limits=(model.lower_limits, model.upper_limits),
+                clear_errors=opts.clear_errors,
+                dry_run=opts.dry_run,
+                clock=clock,
+            )
 
         kin_data = model.create_data()
 
@@ -778,8 +917,16 @@ def servo_live(
             return forward_kinematics(model, kin_data, q).matrix
 
         guard = GuardedArm(
-            arm, SafetyConfig(), dry_run=opts.dry_run, jacobian=jac, forward_kinematics=fk, clock=clock
+            arm,
+            safety,
+            dry_run=opts.dry_run,
+            jacobian=jac,
+            forward_kinematics=fk,
+            clock=clock,
+            points_flange=[[0.0, 0.0, 0.0], list(scenario.camera.T_flange_cam.translation)],
+            joint_limits=(model.lower_limits, model.upper_limits),
         )
+        loop_arm: Arm = guard if opts.arm == "sim" else DecimatedArm(guard, safety.command_rate_hz, clock)
         gcam = GuardedCamera(camera, guard)
         holder: dict[str, RunLog] = {}
 
@@ -794,6 +941,7 @@ def servo_live(
 
         error: BaseException | None = None
         interrupted = False
+        signal_name: str | None = None
         run: RunLog | None = None
         wall0 = time.perf_counter()
         log.info(
@@ -805,10 +953,12 @@ def servo_live(
             target_file.path,
         )
         try:
-            with gcam, guard:
+            with _sigterm_stops(), gcam, guard:
+                if opts.arm != "sim":
+                    _startup_check(arm, fk, safety)
                 run = run_servo(
                     opts.name,
-                    guard,
+                    loop_arm,
                     gcam,
                     pacer,
                     model,
@@ -818,9 +968,10 @@ def servo_live(
                     on_frame=on_frame,
                     image_term=build_image_term(scenario, target_file.depth_m, target),
                 )
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             interrupted = True
-            log.warning("servo interrupted; the arm was stopped and disconnected")
+            signal_name = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+            log.warning("servo interrupted by %s; the arm was stopped and disconnected", signal_name)
         except Exception as exc:
             error = exc
             log.error("servo stopped by %s: %s", type(exc).__name__, exc)
@@ -829,6 +980,11 @@ def servo_live(
             if run is not None:  # ended early: run_servo did not get to count the frames
                 run.steps = len(run.rows.get("t", []))
         wall = time.perf_counter() - wall0
+        stop_failures = list(guard.stop_failures)
+        if stop_failures:
+            log.error("failures while stopping (beside the cause): %s", "; ".join(map(str, stop_failures)))
+        if error is None and not interrupted and stop_failures:
+            error = stop_failures[0]
     finally:
         if sim is not None:
             sim.close()
@@ -840,7 +996,29 @@ def servo_live(
             log.error("writing the recording failed: %s", exc)
             if error is None:
                 error = exc
-    return _write_outputs(opts, scenario, target_file, run, start_q, error, interrupted, wall, recorder)
+    more: dict[str, Any] = {
+        "signal": signal_name,
+        "stop_failures": [f"{type(e).__name__}: {e}" for e in stop_failures],
+        "safety": {
+            "command_rate_hz": safety.command_rate_hz,
+            "servo_rate_hz": settings.servo_rate_hz,
+            "linear_speed_limit": safety.linear_speed_limit,
+            "linear_accel_limit": safety.linear_accel_limit,
+            "loop_timeout_ms": safety.loop_timeout_ms,
+            "lookahead_s": safety.lookahead_s,
+        },
+    }
+    if opts.dry_run:
+        bindings = [b for _, b in guard.dry_run_log]
+        more["dry_run_commands"] = len(bindings)
+        more["dry_run_limited"] = sum(b != "none" for b in bindings)
+    outcome = _write_outputs(
+        opts, scenario, target_file, run, start_q, error, interrupted, wall, recorder, more
+    )
+    outcome.signal = signal_name
+    outcome.stop_failures = stop_failures
+    outcome.safety = safety
+    return outcome
 
 
 def _write_outputs(
@@ -853,6 +1031,7 @@ def _write_outputs(
     interrupted: bool,
     wall: float,
     recorder: Recorder | None,
+    more: dict[str, Any] | None = None,
 ) -> ServoOutcome:
     out = Path(opts.out)
     converged = bool(run is not None and run.converged and error is None and not interrupted)
@@ -870,6 +1049,7 @@ def _write_outputs(
         "error": None if error is None else f"{type(error).__name__}: {error}",
         "recording": [] if recorder is None else [str(p) for p in recorder.paths],
     }
+    extra.update(more or {})
     runs = [run] if run is not None and run.rows else []
     content = summary(f"live-{opts.arm}", runs, extra)
     written: list[Path] = []
@@ -917,12 +1097,14 @@ __all__ = [
     "TargetFileError",
     "TeachOptions",
     "TeachResult",
+    "Terminated",
     "check_mode",
     "depth_to_z16",
     "load_target",
     "make_arm",
     "make_camera",
     "parse_camera_spec",
+    "resolve_safety",
     "servo_live",
     "teach_live",
     "write_target",

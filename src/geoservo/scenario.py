@@ -17,7 +17,9 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 backing_distance, backing_size, feature_pose, feature_offset``;
 ``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
 ``[plant] timestep, integrator, armature, joint_damping, joint_limits``;
-``[model] armature, mass_scale`` (the controller's model; perturb it here).
+``[model] armature, mass_scale`` (the controller's model; perturb it here);
+``[safety]``: the real arm's limits, workspace, tool and controller-side
+settings (keys: :data:`geoservo.hardware.safety.SAFETY_KEYS`).
 A transform is ``{ xyz = [x, y, z], rpy = [roll, pitch, yaw] }`` (m, rad),
 ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 """
@@ -36,6 +38,7 @@ import numpy as np
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
 from geoservo.control.servo_law import SpeedLimits
+from geoservo.hardware.safety import SafetyConfig, safety_config
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmParameters
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
@@ -111,6 +114,7 @@ class Scenario:
     model: ArmParameters = field(default_factory=ArmParameters)
     transport: dict[str, Any] = field(default_factory=dict)
     noise: tuple[float, float] = (0.0, 0.0)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     source: str = "<memory>"
 
     def with_initial(self, names: list[str]) -> Scenario:
@@ -136,6 +140,7 @@ _TOP = {
     "plant",
     "model",
     "transport",
+    "safety",
 }
 
 
@@ -435,8 +440,17 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         model=_model(_table(data, "model", "")),
         transport=_transport(_table(data, "transport", "")),
         noise=_noise(_table(data, "camera", "")),
+        safety=_safety(_table(data, "safety", "")),
         source=source,
     )
+
+
+def _safety(t: Mapping[str, Any]) -> SafetyConfig:
+    """``[safety]``: parsed by :func:`geoservo.hardware.safety.safety_config` (its errors name the key)."""
+    try:
+        return safety_config(t, where="safety")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:

@@ -1,36 +1,79 @@
 """Fakes of the vendor SDKs, mimicking their method names, arguments and returns.
 
-- :class:`FakeXArmAPI` follows ``xarm.wrapper.XArmAPI`` (xarm-python-sdk 1.18):
-  setters return an int code (0 = success), getters a ``(code, value)`` tuple;
-  attributes ``connected``, ``error_code``, ``warn_code``, ``mode``, ``state``,
-  ``realtime_joint_speeds``. Calls on a disconnected arm return -1 as the SDK's
-  ``xarm_is_connected`` decorator does; a velocity command before
-  ``motion_enable(True)`` + ``set_state(0)`` returns 9 (state not ready), as the
-  SDK's move-command check does. Every call is recorded in ``calls``.
+- :class:`FakeXArmAPI` follows ``xarm.wrapper.XArmAPI`` (xarm-python-sdk 1.18.5,
+  read from its sources): setters return an int code (0 = success), getters a
+  ``(code, value)`` tuple, ``set_fence_mode`` the raw reply list; attributes
+  ``connected``, ``error_code``, ``warn_code``, ``mode``, ``state``, ``axis``,
+  ``version_number``, ``tcp_offset``, ``collision_sensitivity``,
+  ``realtime_joint_speeds``. Behaviour copied from the SDK:
+
+  - a call on a disconnected arm returns -1 (``xarm_is_connected``);
+  - read calls turn codes 1 (error), 2 (warning) and 9 (not ready) into 0
+    (``_check_code`` without ``is_move_cmd``); move commands return 1 while
+    the controller has an error and 9 unless enabled and in state 0;
+  - ``error_code`` / ``warn_code`` are what the report socket last pushed, refreshed
+    every ``report_period_s`` (5 Hz) on the fake's clock; ``get_err_warn_code()``
+    asks the controller and is fresh; the error/warn callback fires on a refresh
+    that changes them, the connect callback when the link drops;
+  - ``duration`` of ``vc_set_cartesian_velocity`` is dropped below firmware 1.8.0;
+  - ``emergency_stop()`` is ``set_state(4)`` retried, and returns ``None``.
+
+  Faults to inject: :meth:`FakeXArmAPI.collide` (error C31, state 4),
+  :meth:`FakeXArmAPI.kill_link`, ``block={"name": seconds}`` (a call that hangs
+  as on a dead link), ``error_code=`` at start, ``version=`` of the firmware.
+  With ``jacobian=`` the fake integrates the commanded tool twist into the
+  joint angles on its clock, and raises C23 when a joint passes ``joint_limits``.
+  Every call is recorded in ``calls``.
 - :func:`make_fake_rs` builds a stand-in ``pyrealsense2`` module with
   ``pipeline``, ``config``, ``stream``, ``format``, ``option`` and the three
   post-processing filters, whose ``process`` records the order it ran in.
+  ``wait_for_frames`` without frames left raises ``RuntimeError("Frame didn't
+  arrive within N")`` after blocking ``N`` ms (through an injectable ``sleep``),
+  or, with ``repeat_last``, keeps delivering the last frame (a stale stream).
 """
 
 from __future__ import annotations
 
+import threading
+import time
 import types
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from geoservo.hardware.xarm import pose_from_sdk, pose_to_sdk
+
 # --------------------------------------------------------------------------- xArm
+
+#: SDK calls that change nothing on the controller.
+READ_ONLY = frozenset(
+    {
+        "__init__",
+        "get_version",
+        "get_err_warn_code",
+        "get_joint_states",
+        "get_servo_angle",
+        "get_position",
+        "get_reduced_states",
+        "register_error_warn_changed_callback",
+        "register_connect_changed_callback",
+        "release_error_warn_changed_callback",
+        "release_connect_changed_callback",
+        "disconnect",
+    }
+)
 
 
 @dataclass
 class Call:
-    """One recorded SDK call."""
+    """One recorded SDK call (``t`` on the fake's clock)."""
 
     name: str
     args: tuple[Any, ...] = ()
     kwargs: dict[str, Any] = field(default_factory=dict)
+    t: float = 0.0
 
 
 class FakeXArmAPI:
@@ -49,24 +92,63 @@ class FakeXArmAPI:
         error_code: int = 0,
         warn_code: int = 0,
         reachable: bool = True,
+        version: tuple[int, int, int] = (2, 3, 0),
+        axis: int = 6,
+        clock: Callable[[], float] = time.monotonic,
+        report_period_s: float = 0.2,
+        block: dict[str, float] | None = None,
+        jacobian: Callable[[np.ndarray], np.ndarray] | None = None,
+        forward_kinematics: Callable[[np.ndarray], np.ndarray] | None = None,
+        joint_limits: tuple[Sequence[float], Sequence[float]] | None = None,
+        tcp_offset: Sequence[float] = (0.0,) * 6,
+        position_offset_mm: Sequence[float] = (0.0, 0.0, 0.0),
     ) -> None:
         self.port = port
         self.is_radian = is_radian
         self.calls: list[Call] = []
         self.fail = dict(fail or {})
         self.raise_on = dict(raise_on or {})
-        self.error_code = error_code
-        self.warn_code = warn_code
+        self.block = dict(block or {})
+        self.clock = clock
+        self.report_period_s = report_period_s
+        self._true_error = error_code
+        self._true_warn = warn_code
+        self._reported_error = error_code
+        self._reported_warn = warn_code
+        self._last_report = clock()
+        self._version = tuple(version)
+        self._axis = axis
         self.mode = 0
         self.state = 4  # stopped until set_state(0)
         self.motion_enabled = False
-        self.tcp_load: list[Any] = [0.0, [0.0, 0.0, 0.0]]
-        self.tcp_offset = [0.0] * 6
+        self.tcp_load: list[Any] = [0.82, [0.0, 0.0, 48.0]]
+        self._tcp_offset = list(tcp_offset)
         self.q = [*q, 0.0]  # the SDK reports 7 joints
         self.qd = [*qd, 0.0]
         self.velocity = [0.0] * 6
+        self.last_duration: float | None = None
+        self._velocity_until = 0.0
+        self._t_integrated = clock()
+        self._jacobian = jacobian
+        self._fk = forward_kinematics
+        self._joint_limits = joint_limits
+        self._position_offset_mm = list(position_offset_mm)
+        self.reduced: list[Any] = [
+            False,
+            [750, -750, 750, -750, 900, -200],
+            1000.0,
+            3.14,
+            [-6.28, 6.28, -2.06, 2.09, -3.93, 0.19, -6.28, 6.28, -1.69, 3.14, -6.28, 6.28, 0.0, 0.0],
+            False,
+            False,
+        ]
+        self._collision_sensitivity = 3
+        self.self_collision = True
+        self.estops = 0
+        self._callbacks: dict[str, list[Callable[[Any], None]]] = {"error_warn": [], "connect": []}
+        self._release = threading.Event()
         self._connected = False
-        self.calls.append(Call("__init__", (port,), {"is_radian": is_radian}))
+        self.calls.append(Call("__init__", (port,), {"is_radian": is_radian}, clock()))
         if not do_not_open and reachable:
             self._connected = True
 
@@ -76,12 +158,97 @@ class FakeXArmAPI:
         return self._connected
 
     @property
+    def version_number(self) -> tuple[int, ...]:
+        return self._version if self._connected else (0, 0, 0)
+
+    @property
+    def version(self) -> str:
+        return "v" + ".".join(str(v) for v in self._version)
+
+    @property
+    def axis(self) -> int:
+        return self._axis
+
+    @property
+    def error_code(self) -> int:
+        self._tick()
+        return self._reported_error
+
+    @property
+    def warn_code(self) -> int:
+        self._tick()
+        return self._reported_warn
+
+    @property
+    def tcp_offset(self) -> list[float]:
+        return list(self._tcp_offset)
+
+    @property
+    def collision_sensitivity(self) -> int:
+        return self._collision_sensitivity
+
+    @property
     def realtime_joint_speeds(self) -> list[float]:
         return list(self.qd)
 
+    # -- the controller, simulated ------------------------------------------
+    def _tick(self) -> None:
+        """Integrate the motion and push a report every ``report_period_s``."""
+        now = self.clock()
+        if self._jacobian is not None:
+            dt = max(now - self._t_integrated, 0.0)
+            if self._velocity_until < now:  # `duration` expired: the controller stops the arm
+                moving_dt = max(self._velocity_until - self._t_integrated, 0.0)
+            else:
+                moving_dt = dt
+            if moving_dt > 0 and any(self.velocity) and self.state == 0:
+                v = np.asarray(self.velocity, float)
+                xi = np.concatenate([v[:3] / 1000.0, v[3:]])
+                q = np.asarray(self.q[:6], float)
+                qd = np.linalg.pinv(self._jacobian(q)) @ xi
+                q = q + qd * moving_dt
+                self.q[:6] = [float(a) for a in q]
+                self.qd[:6] = [float(a) for a in qd]
+                if self._joint_limits is not None:
+                    lo, hi = np.asarray(self._joint_limits[0]), np.asarray(self._joint_limits[1])
+                    if np.any(q < lo) or np.any(q > hi):
+                        self._fault(23)
+            elif self.state != 0 or not any(self.velocity) or self._velocity_until < now:
+                self.qd[:6] = [0.0] * 6
+            self._t_integrated = now
+        if now - self._last_report >= self.report_period_s:
+            self._last_report = now
+            changed = (self._reported_error, self._reported_warn) != (self._true_error, self._true_warn)
+            self._reported_error, self._reported_warn = self._true_error, self._true_warn
+            if changed and self._connected:
+                for cb in list(self._callbacks["error_warn"]):
+                    cb({"error_code": self._reported_error, "warn_code": self._reported_warn})
+
+    def _fault(self, code: int) -> None:
+        self._true_error = code
+        self.state = 4
+        self.velocity = [0.0] * 6
+
+    def collide(self) -> None:
+        """A collision: the controller raises C31 and stops (state 4); reported at the next tick."""
+        self._fault(31)
+
+    def kill_link(self) -> None:
+        """The network link dies: calls return -1 and the connect callback fires."""
+        self._connected = False
+        for cb in list(self._callbacks["connect"]):
+            cb({"connected": False, "reported": False})
+
+    def release_blocked(self) -> None:
+        """Let blocked calls return (test teardown)."""
+        self._release.set()
+
     # -- helpers --
     def _record(self, name: str, *args: Any, **kwargs: Any) -> int | None:
-        self.calls.append(Call(name, args, kwargs))
+        self.calls.append(Call(name, args, kwargs, self.clock()))
+        if name in self.block:
+            self._release.wait(self.block.pop(name))
+        self._tick()
         if name in self.raise_on:
             raise self.raise_on[name]
         if name in self.fail:
@@ -98,6 +265,10 @@ class FakeXArmAPI:
         """The recorded ``vc_set_cartesian_velocity`` calls."""
         return [c for c in self.calls if c.name == "vc_set_cartesian_velocity"]
 
+    def _set_ok(self) -> bool:
+        """Whether a setting may change now (the controller refuses while it has an error)."""
+        return self._true_error == 0
+
     # -- SDK methods (names and arguments as in xarm/wrapper/xarm_api.py) --
     def connect(
         self,
@@ -107,25 +278,53 @@ class FakeXArmAPI:
         axis: int | None = None,
         **kwargs: Any,
     ) -> None:
-        self.calls.append(Call("connect", (), {"port": port}))
+        self.calls.append(Call("connect", (), {"port": port}, self.clock()))
         self._connected = True
 
     def disconnect(self) -> None:
-        self.calls.append(Call("disconnect"))
+        self.calls.append(Call("disconnect", (), {}, self.clock()))
         self._connected = False
+
+    def register_error_warn_changed_callback(self, callback: Any = None) -> bool:
+        self.calls.append(Call("register_error_warn_changed_callback", (callback,)))
+        self._callbacks["error_warn"].append(callback)
+        return True
+
+    def register_connect_changed_callback(self, callback: Any = None) -> bool:
+        self.calls.append(Call("register_connect_changed_callback", (callback,)))
+        self._callbacks["connect"].append(callback)
+        return True
+
+    def release_error_warn_changed_callback(self, callback: Any = None) -> bool:
+        self.calls.append(Call("release_error_warn_changed_callback", (callback,)))
+        if callback in self._callbacks["error_warn"]:
+            self._callbacks["error_warn"].remove(callback)
+        return True
+
+    def release_connect_changed_callback(self, callback: Any = None) -> bool:
+        self.calls.append(Call("release_connect_changed_callback", (callback,)))
+        if callback in self._callbacks["connect"]:
+            self._callbacks["connect"].remove(callback)
+        return True
+
+    def get_version(self) -> tuple[int, str]:
+        code = self._record("get_version")
+        if code is not None:
+            return code, "xArm is not connect"
+        return 0, self.version
 
     def clean_error(self) -> int:
         code = self._record("clean_error")
         if code is not None:
             return code
-        self.error_code = 0
+        self._true_error = 0
         return 0
 
     def clean_warn(self) -> int:
         code = self._record("clean_warn")
         if code is not None:
             return code
-        self.warn_code = 0
+        self._true_warn = 0
         return 0
 
     def motion_enable(self, enable: bool = True, servo_id: int | None = None) -> int:
@@ -146,6 +345,8 @@ class FakeXArmAPI:
         code = self._record("set_state", state=state)
         if code is not None:
             return code
+        if state == 0 and self._true_error:
+            return 1
         self.state = state
         if state == 4:
             self.velocity = [0.0] * 6
@@ -170,7 +371,7 @@ class FakeXArmAPI:
         code = self._record("set_tcp_offset", list(offset), is_radian=is_radian, wait=wait)
         if code is not None:
             return code
-        self.tcp_offset = list(offset)
+        self._tcp_offset = list(offset)
         return 0
 
     def get_joint_states(
@@ -179,7 +380,9 @@ class FakeXArmAPI:
         code = self._record("get_joint_states", is_radian=is_radian, num=num)
         if code is not None:
             return code, "xArm is not connect"
-        return 0, [list(self.q), list(self.qd), [0.0] * 7]
+        if self._version < (1, 9, 0):
+            return -4, "command does not exist"
+        return 0, [list(self.q), list(self.qd), [0.0] * 7]  # codes 1, 2, 9 read as 0
 
     def get_servo_angle(
         self, servo_id: int | None = None, is_radian: bool | None = None, is_real: bool = False
@@ -189,17 +392,29 @@ class FakeXArmAPI:
             return code, "xArm is not connect"
         return 0, list(self.q)
 
+    def get_position(self, is_radian: bool | None = None) -> tuple[int, list[float] | str]:
+        code = self._record("get_position", is_radian=is_radian)
+        if code is not None:
+            return code, "xArm is not connect"
+        if self._fk is None:
+            return 0, [300.0, 0.0, 300.0, np.pi, 0.0, 0.0]
+        T = self._fk(np.asarray(self.q[:6], float)) @ pose_from_sdk(self._tcp_offset)
+        pose = pose_to_sdk(T)
+        return 0, [pose[i] + (self._position_offset_mm[i] if i < 3 else 0.0) for i in range(6)]
+
     def get_err_warn_code(self, show: bool = False, lang: str = "en") -> tuple[int, list[int]]:
-        self.calls.append(Call("get_err_warn_code"))
-        return 0, [self.error_code, self.warn_code]
+        code = self._record("get_err_warn_code")
+        if code is not None:
+            return code, [self._reported_error, self._reported_warn]
+        return 0, [self._true_error, self._true_warn]
 
     def vc_set_cartesian_velocity(
         self,
         speeds: Sequence[float],
         is_radian: bool | None = None,
         is_tool_coord: bool = False,
+        check_mode: bool = True,
         duration: float = -1,
-        **kwargs: Any,
     ) -> int:
         code = self._record(
             "vc_set_cartesian_velocity",
@@ -210,14 +425,73 @@ class FakeXArmAPI:
         )
         if code is not None:
             return code
+        if self._true_error:
+            return 1  # HAS_ERROR: move commands report it
         if not self.motion_enabled or self.state != 0:
             return 9  # STATE_NOT_READY, as the SDK's _check_code gives for move commands
         self.velocity = [float(s) for s in speeds]
+        self.last_duration = duration if self._version >= (1, 8, 0) else -1
+        hold = self.last_duration if self.last_duration and self.last_duration > 0 else float("inf")
+        self._velocity_until = self.clock() + hold
         return 0
 
     def emergency_stop(self) -> None:
-        self.calls.append(Call("emergency_stop"))
-        self.velocity = [0.0] * 6
+        self.calls.append(Call("emergency_stop", (), {}, self.clock()))
+        self.estops += 1
+        if self._connected:
+            self.state = 4
+            self.velocity = [0.0] * 6
+
+    # -- reduced mode and collision settings (xarm/x3/xarm.py) --
+    def get_reduced_states(self, is_radian: bool | None = None) -> tuple[int, list[Any]]:
+        code = self._record("get_reduced_states", is_radian=is_radian)
+        if code is not None:
+            return code, []
+        r = self.reduced
+        return 0, [r[0], list(r[1]), r[2], r[3], list(r[4]), r[5], r[6]]
+
+    def _setter(self, name: str, index: int, value: Any, *args: Any, **kwargs: Any) -> int:
+        code = self._record(name, value, *args, **kwargs)
+        if code is not None:
+            return code
+        if not self._set_ok():
+            return 1
+        self.reduced[index] = value
+        return 0
+
+    def set_reduced_mode(self, on_off: bool) -> int:
+        return self._setter("set_reduced_mode", 0, bool(on_off))
+
+    def set_reduced_max_tcp_speed(self, speed: float) -> int:
+        return self._setter("set_reduced_max_tcp_speed", 2, float(speed))
+
+    def set_reduced_max_joint_speed(self, speed: float, is_radian: bool | None = None) -> int:
+        return self._setter("set_reduced_max_joint_speed", 3, float(speed), is_radian=is_radian)
+
+    def set_reduced_tcp_boundary(self, boundary: Sequence[float]) -> int:
+        return self._setter("set_reduced_tcp_boundary", 1, [int(b) for b in boundary])
+
+    def set_reduced_joint_range(self, joint_range: Sequence[float], is_radian: bool | None = None) -> int:
+        return self._setter(
+            "set_reduced_joint_range", 4, [float(j) for j in joint_range], is_radian=is_radian
+        )
+
+    def set_fence_mode(self, on_off: bool) -> list[int]:
+        return [self._setter("set_fence_mode", 5, bool(on_off))]  # the SDK returns the reply list
+
+    def set_collision_sensitivity(self, value: int, wait: bool = True) -> int:
+        code = self._record("set_collision_sensitivity", value, wait=wait)
+        if code is not None:
+            return code
+        self._collision_sensitivity = int(value)
+        return 0
+
+    def set_self_collision_detection(self, on_off: bool) -> int:
+        code = self._record("set_self_collision_detection", on_off)
+        if code is not None:
+            return code
+        self.self_collision = bool(on_off)
+        return 0
 
 
 def fake_factory(**kwargs: Any) -> tuple[list[FakeXArmAPI], Any]:
@@ -306,6 +580,11 @@ class FakeRealSense:
     wait_timeouts: list[int] = field(default_factory=list)
     last_processed: FakeFrame | None = None
     filters: list[_Filter] = field(default_factory=list)
+    repeat_last: bool = False
+    sleep: Callable[[float], None] = time.sleep
+    blocked_ms: float = 0.0
+    delivered: int = 0
+    _last: FakeFrame | None = None
 
 
 def make_fake_rs(
@@ -319,9 +598,20 @@ def make_fake_rs(
     ppx: float = 321.7,
     ppy: float = 238.4,
     fail_start: str | None = None,
+    repeat_last: bool = False,
+    sleep: Callable[[float], None] = time.sleep,
 ) -> tuple[types.SimpleNamespace, FakeRealSense]:
-    """A fake ``pyrealsense2`` module and its shared state."""
+    """A fake ``pyrealsense2`` module and its shared state.
+
+    When ``frames`` run out, ``wait_for_frames(timeout_ms)`` blocks for
+    ``timeout_ms`` (through ``sleep``) and raises ``RuntimeError`` as
+    librealsense does (a camera that stopped delivering); with
+    ``repeat_last`` it returns the last frame again, same frame number (a
+    stale stream).
+    """
     st = FakeRealSense(
+        repeat_last=repeat_last,
+        sleep=sleep,
         frames=list(frames),
         depth_scale=depth_scale,
         intrinsics=types.SimpleNamespace(
@@ -386,8 +676,14 @@ def make_fake_rs(
             if not self._running:
                 raise RuntimeError("wait_for_frames cannot be called before start()")
             if not st.frames:
+                if st.repeat_last and st._last is not None:
+                    return FakeFrameset(st._last)
+                st.sleep(timeout_ms / 1000.0)
+                st.blocked_ms += timeout_ms
                 raise RuntimeError(f"Frame didn't arrive within {timeout_ms}")
-            return FakeFrameset(st.frames.pop(0))
+            st._last = st.frames.pop(0)
+            st.delivered += 1
+            return FakeFrameset(st._last)
 
         def stop(self) -> None:
             self._running = False

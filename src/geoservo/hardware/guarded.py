@@ -8,19 +8,28 @@ Leaving the ``with`` block in any way, KeyboardInterrupt included, stops the
 arm and disconnects it.
 
 In dry-run mode the arm is connected and its state read, but motion commands
-are only logged (logger ``geoservo.hardware.guarded``), never forwarded;
-``stop()`` is still forwarded, since it only brings the arm to rest.
+are only logged with their safety verdict (logger ``geoservo.hardware.guarded``),
+never forwarded, and neither is ``stop()``: nothing was commanded, and a dry
+run changes no state of the arm (the xArm backend's own dry run also leaves
+the mode, state, errors, TCP offset and payload alone).
+
+A failure while stopping never replaces the error that caused the stop: it
+is logged beside it and kept in :attr:`GuardedArm.stop_failures`.
+
+:class:`DecimatedArm` splits the rates: the law reads and commands it at its
+own rate, and it talks to the arm controller at ``command_rate_hz``.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections.abc import Callable
 from types import TracebackType
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError
 from geoservo.hardware.interfaces import Arm, DepthFrame, Device, JointState
@@ -53,6 +62,10 @@ class GuardedArm(Device):
         forward_kinematics: ``q -> T_base_flange (4, 4)`` (m); enables the
             workspace box.
         clock: monotonic clock of the watchdogs, s.
+        points_flange: (k, 3) points in the flange frame that must stay in the
+            workspace, m (default the flange origin; live adds the camera).
+        joint_limits: ``(lower, upper)`` joint limits, rad: enables the
+            joint-limit slow-down (with ``jacobian``).
     """
 
     def __init__(
@@ -65,6 +78,8 @@ class GuardedArm(Device):
         jacobian: Callable[[FloatArray], FloatArray] | None = None,
         forward_kinematics: Callable[[FloatArray], FloatArray] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        points_flange: ArrayLike | None = None,
+        joint_limits: tuple[ArrayLike, ArrayLike] | None = None,
     ) -> None:
         self.arm = arm
         self.config = config if config is not None else SafetyConfig()
@@ -73,34 +88,55 @@ class GuardedArm(Device):
         self._jacobian = jacobian
         self._fk = forward_kinematics
         self._clock = clock
-        self.monitor = SafetyMonitor(self.config, clock)
+        self._points = points_flange
+        self._joint_limits = joint_limits
+        self.monitor = self._new_monitor()
         self.drives: frozenset[str] = frozenset(arm.drives)
         self._state: JointState | None = None
         self.last_command: LimitedTwist | None = None
         self.commands_sent = 0
+        #: commands the dry run would have sent (twist, binding).
+        self.dry_run_log: list[tuple[FloatArray, str]] = []
+        #: failures while stopping, logged beside the error that caused the stop.
+        self.stop_failures: list[BaseException] = []
+        self._last_reason = ""
+
+    def _new_monitor(self) -> SafetyMonitor:
+        return SafetyMonitor(
+            self.config, self._clock, points_flange=self._points, joint_limits=self._joint_limits
+        )
 
     # -- connection ------------------------------------------------------------
 
     def connect(self) -> None:
         """Connect the wrapped arm and reset the safety state."""
         self.arm.connect()
-        self.monitor = SafetyMonitor(self.config, self._clock)
+        self.monitor = self._new_monitor()
+        c = self.config
         self.log.info(
-            "guarded arm connected%s: |v| <= %.3f m/s, |w| <= %.3f rad/s, |qd| <= %.4f rad/s",
+            "guarded arm connected%s: |v| <= %.3f m/s, |w| <= %.3f rad/s, |qd| <= %.4f rad/s, "
+            "|dv/dt| <= %.3f m/s^2, |dw/dt| <= %.3f rad/s^2, commands at %.0f Hz, loop watchdog "
+            "%.0f ms, workspace look-ahead %.2f s",
             " (DRY RUN: motion commands are logged, not sent)" if self.dry_run else "",
-            self.config.linear_speed_limit,
-            self.config.angular_speed_limit,
-            self.config.joint_speed_limit,
+            c.linear_speed_limit,
+            c.angular_speed_limit,
+            c.joint_speed_limit,
+            c.linear_accel_limit,
+            c.angular_accel_limit,
+            c.command_rate_hz,
+            c.loop_timeout_ms,
+            c.lookahead_s,
         )
 
     def disconnect(self) -> None:
         """Stop the arm (best effort), then disconnect it; raise the first failure."""
         first: BaseException | None = None
         try:
-            self.arm.stop()
+            if not self.dry_run:
+                self.arm.stop()
         except BaseException as exc:
             first = exc
-            self.log.error("stop before disconnect failed: %r", exc)
+            self.log.error("stop before disconnect failed: %s", exc)
         try:
             self.arm.disconnect()
         except BaseException as exc:
@@ -153,18 +189,34 @@ class GuardedArm(Device):
 
     def _stop_after(self, reason: BaseException) -> None:
         self.log.error("stopping the arm: %s", reason)
-        try:
-            self.stop()
-        except BaseException as exc:
-            self.log.critical("stop after %r failed: %r; the arm may be moving", reason, exc)
+        self._stop_beside(reason)
 
-    def _kinematics(self) -> tuple[FloatArray | None, FloatArray | None]:
+    def _stop_beside(self, reason: BaseException) -> None:
+        """Stop; a failure is logged beside ``reason`` and kept, never raised in its place."""
+        if self.dry_run:
+            return
+        self.monitor.reset()
+        try:
+            self.arm.stop()
+        except BaseException as exc:
+            self.stop_failures.append(exc)
+            estop = getattr(self.arm, "emergency_stop", None)
+            if callable(estop) and not getattr(self.arm, "estopped", False):
+                estop()
+            self.log.critical(
+                "stopping after %s failed too: %s (%s)",
+                reason,
+                exc,
+                "emergency stop issued" if callable(estop) else "the arm may still be moving",
+            )
+
+    def _kinematics(self) -> tuple[FloatArray | None, FloatArray | None, FloatArray | None]:
         if self._jacobian is None and self._fk is None:
-            return None, None
+            return None, None, None
         state = self._state if self._state is not None else self.read_joint_state()
         J = None if self._jacobian is None else np.asarray(self._jacobian(state.q), float)
         T = None if self._fk is None else np.asarray(self._fk(state.q), float)
-        return J, T
+        return J, T, np.asarray(state.q, float)
 
     def send_body_velocity(self, xi: FloatArray) -> None:
         """Limit and send a flange body twist ``(v m/s, w rad/s)``.
@@ -175,17 +227,22 @@ class GuardedArm(Device):
             NotImplementedError: the arm has no velocity drive.
         """
         if "velocity" not in self.drives:
-            raise NotImplementedError(
-                f"the guarded arm has no velocity drive (drives={sorted(self.drives)})"
-            )
+            raise NotImplementedError(f"the guarded arm has no velocity drive (drives={sorted(self.drives)})")
         try:
             x = check_finite(xi, "body twist")
-            J, T = self._kinematics()
-            lim = self.monitor.filter(x, J, T)
+            J, T, q = self._kinematics()
+            lim = self.monitor.filter(x, J, T, q)
         except BaseException as exc:
             self._stop_after(exc)
             raise
         self.last_command = lim
+        reason = self.monitor.reason
+        if reason != self._last_reason:
+            if reason:
+                self.log.warning("slowing down: %s", reason)
+            else:
+                self.log.info("no longer slowed down (was: %s)", self._last_reason)
+            self._last_reason = reason
         if lim.binding != "none":
             self.log.debug(
                 "command limited (%s): scale %.3f, %s -> %s",
@@ -195,7 +252,13 @@ class GuardedArm(Device):
                 np.round(lim.xi, 5).tolist(),
             )
         if self.dry_run:
-            self.log.info("dry-run: would send body twist %s", np.round(lim.xi, 6).tolist())
+            self.dry_run_log.append((lim.xi.copy(), lim.binding))
+            self.log.info(
+                "dry-run: would send body twist %s (verdict: %s%s)",
+                np.round(lim.xi, 6).tolist(),
+                "ok" if lim.binding == "none" else f"limited by {lim.binding}",
+                f", {reason}" if reason else "",
+            )
             return
         try:
             self.arm.send_body_velocity(lim.xi)
@@ -207,9 +270,7 @@ class GuardedArm(Device):
     def send_joint_torque(self, tau: FloatArray) -> None:
         """Check (finite), clip to ``joint_torque_limit`` N m and send joint torques."""
         if "torque" not in self.drives:
-            raise NotImplementedError(
-                f"the guarded arm has no torque drive (drives={sorted(self.drives)})"
-            )
+            raise NotImplementedError(f"the guarded arm has no torque drive (drives={sorted(self.drives)})")
         try:
             t = clip_torque(tau, self.config.joint_torque_limit)
             self.monitor.check_watchdogs()
@@ -218,6 +279,7 @@ class GuardedArm(Device):
             raise
         if self.dry_run:
             self.log.info("dry-run: would send joint torque %s", np.round(t, 4).tolist())
+            self.monitor.loop_watchdog.feed()
             return
         try:
             self.arm.send_joint_torque(t)
@@ -227,9 +289,119 @@ class GuardedArm(Device):
         self.commands_sent += 1
 
     def stop(self) -> None:
-        """Bring the arm to rest now (forwarded even in dry-run) and reset the rate limiter."""
+        """Bring the arm to rest now and reset the rate limiter (nothing is sent in a dry run).
+
+        Called while an exception is being handled (the servo loop's
+        ``except: arm.stop(); raise``), a failure to stop is logged beside
+        that exception and kept in :attr:`stop_failures` instead of replacing it.
+        """
+        handling = sys.exc_info()[1]
+        if handling is not None:
+            self._stop_beside(handling)
+            return
         self.monitor.reset()
+        if not self.dry_run:
+            self.arm.stop()
+
+
+class DecimatedArm:
+    """Talks to the arm controller at ``rate_hz`` while the law runs at its own rate.
+
+    The servo loop reads the state and sends a command every law step (e.g.
+    250 Hz); this wrapper reads the arm and forwards the latest command only
+    once per period of ``rate_hz`` (e.g. 100 Hz, what the xArm controller
+    sustains: one read and one command per period). Between two reads the
+    state is predicted from the last one, ``q + qd (t - t_read)``, so the
+    law's own reference model (velocity drive) keeps integrating at the law
+    rate. ``stop`` and torque commands are always forwarded.
+
+    Args:
+        arm: the arm (normally a :class:`GuardedArm`).
+        rate_hz: reads and commands per second towards the controller.
+        clock: the loop's clock, s.
+    """
+
+    def __init__(self, arm: Arm, rate_hz: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not (np.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"safety.command_rate_hz must be positive, got {rate_hz}")
+        self.arm = arm
+        self.period = 1.0 / float(rate_hz)
+        self.drives: frozenset[str] = frozenset(arm.drives)
+        self._clock = clock
+        self._next: float | None = None
+        self._due = False
+        self._state: JointState | None = None
+        self._t_read = 0.0
+        self.reads = 0
+        self.sends = 0
+
+    def connect(self) -> None:
+        self.arm.connect()
+
+    def disconnect(self) -> None:
+        self.arm.disconnect()
+
+    def __enter__(self) -> DecimatedArm:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.disconnect()
+
+    def read_joint_state(self) -> JointState:
+        """The arm's state when a controller period is due, else the predicted one."""
+        now = self._clock()
+        if self._state is None or self._next is None or now >= self._next - 1e-9:
+            self._state = self.arm.read_joint_state()
+            self._t_read = now
+            self.reads += 1
+            self._due = True
+            if self._next is None or now - self._next > self.period:
+                self._next = now + self.period  # late: restart the schedule
+            else:
+                self._next += self.period
+            return self._state
+        s = self._state
+        return JointState(t=s.t + (now - self._t_read), q=s.q + s.qd * (now - self._t_read), qd=s.qd)
+
+    def send_body_velocity(self, xi: FloatArray) -> None:
+        """Forward the twist if this law step read the arm (once per controller period)."""
+        if self._due or self._state is None:
+            self._due = False
+            self.arm.send_body_velocity(xi)
+            self.sends += 1
+
+    def send_joint_torque(self, tau: FloatArray) -> None:
+        self.arm.send_joint_torque(tau)
+
+    def stop(self) -> None:
         self.arm.stop()
 
 
-__all__ = ["GuardedArm", "UnsafeCommandError"]
+def check_startup_pose(
+    T_base_tcp_model: ArrayLike, T_base_tcp_controller: ArrayLike, tolerance_m: float
+) -> float:
+    """Compare the model's TCP pose with the controller's; return the position gap, m.
+
+    Raises:
+        SafetyError: the positions differ by more than ``tolerance_m`` (the
+            model, the TCP offset or the joint zero does not match the arm).
+    """
+    a = np.asarray(T_base_tcp_model, dtype=np.float64)
+    b = np.asarray(T_base_tcp_controller, dtype=np.float64)
+    gap = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+    if not gap <= tolerance_m:
+        raise SafetyError(
+            f"startup check: the model's forward kinematics puts the TCP {1e3 * gap:.1f} mm from where "
+            f"the controller reports it (get_position), limit {1e3 * tolerance_m:.1f} mm "
+            "(safety.fk_tolerance_m); check the TCP offset (safety.tcp_offset) and the arm model"
+        )
+    return gap
+
+
+__all__ = ["DecimatedArm", "GuardedArm", "UnsafeCommandError", "check_startup_pose"]
