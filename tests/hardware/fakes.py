@@ -459,8 +459,8 @@ class FakeXArmAPI:
         self.reduced[index] = value
         return 0
 
-    def set_reduced_mode(self, on_off: bool) -> int:
-        return self._setter("set_reduced_mode", 0, bool(on_off))
+    def set_reduced_mode(self, on: bool) -> int:
+        return self._setter("set_reduced_mode", 0, bool(on))
 
     def set_reduced_max_tcp_speed(self, speed: float) -> int:
         return self._setter("set_reduced_max_tcp_speed", 2, float(speed))
@@ -476,8 +476,8 @@ class FakeXArmAPI:
             "set_reduced_joint_range", 4, [float(j) for j in joint_range], is_radian=is_radian
         )
 
-    def set_fence_mode(self, on_off: bool) -> list[int]:
-        return [self._setter("set_fence_mode", 5, bool(on_off))]  # the SDK returns the reply list
+    def set_fence_mode(self, on: bool) -> list[int]:
+        return [self._setter("set_fence_mode", 5, bool(on))]  # the SDK returns the reply list
 
     def set_collision_sensitivity(self, value: int, wait: bool = True) -> int:
         code = self._record("set_collision_sensitivity", value, wait=wait)

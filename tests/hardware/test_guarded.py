@@ -14,7 +14,7 @@ from geoservo.hardware.interfaces import Arm, DepthFrame
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.hardware.xarm import XArmBackend, XArmConfig
 
-from .fakes import FakeXArmAPI, fake_factory
+from .fakes import READ_ONLY, FakeXArmAPI, fake_factory
 
 ZERO = [0.0] * 6
 
@@ -31,13 +31,15 @@ def make(
     dry_run: bool = False, clock: FakeClock | None = None, **kwargs: object
 ) -> tuple[GuardedArm, list[FakeXArmAPI]]:
     made, factory = fake_factory(**kwargs)
-    backend = XArmBackend(XArmConfig(ip="192.168.1.185"), factory, sleep=lambda s: None)
+    backend = XArmBackend(XArmConfig(ip="192.168.1.185", dry_run=dry_run), factory, sleep=lambda s: None)
     guard = GuardedArm(backend, SafetyConfig(), dry_run=dry_run, clock=clock or FakeClock())
     return guard, made
 
 
 def _tail(api: FakeXArmAPI) -> list[tuple[str, object]]:
-    return [(c.name, c.args[0] if c.args else None) for c in api.calls[-2:]]
+    """The last velocity command and the last call."""
+    last_v = api.velocity_calls()[-1]
+    return [(last_v.name, last_v.args[0]), (api.calls[-1].name, None)]
 
 
 def _sent(api: FakeXArmAPI) -> np.ndarray:
@@ -51,9 +53,11 @@ def test_guarded_is_an_arm() -> None:
 
 
 def test_commands_within_limits_in_mm_per_s_and_clean_exit() -> None:
-    guard, made = make()
+    clock = FakeClock()
+    guard, made = make(clock=clock)
     with guard:
-        for _ in range(12):
+        for _ in range(25):
+            clock.t += 0.01  # 100 Hz
             guard.send_body_velocity(np.array([0.5, 0.5, 0.0, 0.0, 0.0, 2.0]))
     api = made[0]
     sent = _sent(api)
@@ -61,15 +65,16 @@ def test_commands_within_limits_in_mm_per_s_and_clean_exit() -> None:
     ang = np.linalg.norm(sent[:, 3:], axis=1)
     assert np.all(lin_mm <= 50.0 + 1e-9)  # 0.05 m/s in the SDK's mm/s
     assert np.all(ang <= 0.2 + 1e-12)
-    assert len(sent) == 12 + 2  # 12 commands, then zero from stop() and from disconnect()
-    assert np.all(np.diff(lin_mm[:12]) >= -1e-9), "ramps up under the rate limit"
-    assert lin_mm[0] == pytest.approx(10.0)  # max_linear_delta 0.01 m/s per step
-    assert lin_mm[11] == pytest.approx(50.0)
+    assert len(sent) == 25 + 2  # 25 commands, then zero from stop() and from disconnect()
+    assert np.all(np.diff(lin_mm[:25]) >= -1e-9), "ramps up under the acceleration limit"
+    assert lin_mm[0] == pytest.approx(2.5)  # 0.25 m/s^2 over 10 ms
+    assert lin_mm[19] == pytest.approx(50.0)  # full speed after 0.2 s
     assert _tail(api) == [("vc_set_cartesian_velocity", ZERO), ("disconnect", None)]
-    # the setup ran before the first motion command
+    # the setup ran before the first motion command; no error was cleared unasked
     names = api.names()
     i = names.index("vc_set_cartesian_velocity")
-    assert {"clean_error", "motion_enable", "set_mode", "set_state"} <= set(names[:i])
+    assert {"motion_enable", "set_mode", "set_state", "set_reduced_mode"} <= set(names[:i])
+    assert "clean_error" not in names
 
 
 @pytest.mark.parametrize("exc", [KeyboardInterrupt, ValueError])
@@ -130,26 +135,29 @@ def test_check_watchdogs_stops_arm() -> None:
 
 
 def test_dry_run_never_forwards_motion(caplog: pytest.LogCaptureFixture) -> None:
-    guard, made = make(dry_run=True)
+    clock = FakeClock()
+    guard, made = make(dry_run=True, clock=clock)
     with caplog.at_level(logging.INFO, logger="geoservo.hardware.guarded"), guard:
         st = guard.read_joint_state()
         assert st.q.shape == (6,)
-        for _ in range(3):
+        for _ in range(15):
+            clock.t += 0.01  # 15 commands at 100 Hz: past the 0.1 s ramp
             guard.send_body_velocity(np.array([0.02, 0, 0, 0, 0, 0.1]))
     api = made[0]
-    assert "get_joint_states" in api.names() and "set_mode" in api.names()
-    for c in api.velocity_calls():
-        assert c.args[0] == ZERO, "dry run forwarded a motion command"
+    assert "get_joint_states" in api.names()
+    assert set(api.names()) <= READ_ONLY, set(api.names()) - READ_ONLY
+    assert api.velocity_calls() == [], "dry run sent a velocity command"
     assert guard.commands_sent == 0
     msgs = [r.getMessage() for r in caplog.records if "dry-run: would send" in r.getMessage()]
-    assert len(msgs) == 3
+    assert len(msgs) == 15 and "verdict: limited by accel" in msgs[0]
+    assert len(guard.dry_run_log) == 15 and guard.dry_run_log[-1][1] == "none"
     assert guard.last_command is not None and guard.last_command.xi[0] == pytest.approx(0.02)
 
 
 def test_joint_limit_with_jacobian() -> None:
     made, factory = fake_factory()
     backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
-    cfg = SafetyConfig(max_linear_delta=1.0, max_angular_delta=1.0)
+    cfg = SafetyConfig(linear_accel_limit=100.0, angular_accel_limit=100.0)
     J = 0.1 * np.eye(6)
     guard = GuardedArm(backend, cfg, jacobian=lambda q: J, clock=FakeClock())
     with guard:
@@ -165,10 +173,13 @@ def test_workspace_with_forward_kinematics() -> None:
     made, factory = fake_factory()
     backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
     T = np.eye(4)
-    T[:3, 3] = (0.0, 0.0, 0.8995)  # just under the ceiling of the box (z <= 0.9 m)
-    guard = GuardedArm(backend, forward_kinematics=lambda q: T, clock=FakeClock())
+    T[:3, 3] = (0.0, 0.0, 0.7499)  # just under the ceiling of the box (z <= 0.75 m)
+    cfg = SafetyConfig(linear_accel_limit=100.0)
+    clock = FakeClock()
+    guard = GuardedArm(backend, cfg, forward_kinematics=lambda q: T, clock=clock)
     with guard:
         guard.send_body_velocity(np.array([0, 0, 0.01, 0, 0, 0]))  # up: refused
+        clock.t += 0.01
         guard.send_body_velocity(np.array([0, 0, -0.01, 0, 0, 0]))  # down: allowed
     sent = _sent(made[0])
     assert list(sent[0]) == ZERO
@@ -181,7 +192,7 @@ def test_failed_send_stops_and_raises() -> None:
         guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
     api = made[0]
     assert api.names()[-1] == "disconnect" and not api.connected
-    assert "set_state" in api.names()[-6:], "fell back to set_state(4) when zero velocity failed"
+    assert "emergency_stop" in api.names(), "fell back to emergency_stop() when zero velocity failed"
 
 
 def test_torque_not_offered_by_velocity_arm() -> None:

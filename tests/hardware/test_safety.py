@@ -20,11 +20,16 @@ from geoservo.hardware.safety import (
     check_workspace,
     clip_torque,
     dls_inverse,
+    joint_limit_scale,
     limit_body_velocity,
     rate_limit,
+    safety_config,
+    singularity_scale,
 )
 
 CFG = SafetyConfig()
+#: The box of the face tests: +-0.8 m, z in [-0.2, 0.9], no reach sphere.
+BOX = WorkspaceBox((-0.8, -0.8, -0.2), (0.8, 0.8, 0.9), reach_center=None)
 finite = st.floats(-5.0, 5.0, allow_nan=False, allow_infinity=False)
 twists = arrays(np.float64, 6, elements=finite)
 
@@ -41,9 +46,19 @@ def test_defaults_are_safe() -> None:
     assert CFG.joint_speed_limit == pytest.approx(pi / 20)
     assert CFG.linear_speed_limit == pytest.approx(0.05)
     assert CFG.angular_speed_limit == pytest.approx(0.2)
-    assert CFG.workspace.lower == (-0.8, -0.8, -0.2)
-    assert CFG.workspace.upper == (0.8, 0.8, 0.9)
-    assert CFG.depth_timeout_ms == pytest.approx(500.0)
+    assert CFG.workspace.lower == (-0.65, -0.65, 0.0)
+    assert CFG.workspace.upper == (0.65, 0.65, 0.75)
+    assert CFG.workspace.reach_radius == pytest.approx(0.7)  # the xArm6's reach
+    assert CFG.depth_timeout_ms == pytest.approx(250.0)
+    # tied to the real loop: 100 Hz commands, a 5-period watchdog, look-ahead = duration
+    assert CFG.command_period_s == pytest.approx(0.01)
+    assert CFG.loop_timeout_ms == pytest.approx(50.0)
+    assert CFG.lookahead_s == CFG.command_duration_s == pytest.approx(0.5)
+    assert SafetyConfig(command_rate_hz=250.0).loop_timeout_ms == pytest.approx(20.0)
+    with pytest.raises(ValueError, match="looks like mm/s"):
+        SafetyConfig(linear_speed_limit=50.0)
+    with pytest.raises(ValueError, match="collision_sensitivity"):
+        SafetyConfig(collision_sensitivity=7)
     with pytest.raises(ValueError, match="linear_speed_limit"):
         SafetyConfig(linear_speed_limit=-1.0)
     with pytest.raises(ValueError, match="lower < upper"):
@@ -144,7 +159,7 @@ def _pose(p: tuple[float, float, float], R: np.ndarray | None = None) -> np.ndar
 
 
 def test_workspace_inside_edge_and_outside() -> None:
-    box = WorkspaceBox()
+    box = BOX
     xi = np.array([0.05, 0, 0, 0, 0, 0])
     np.testing.assert_array_equal(check_workspace(_pose((0.3, 0, 0.4)), xi, 0.1, box), xi)
     # at the +x face, moving out: refused
@@ -157,7 +172,7 @@ def test_workspace_inside_edge_and_outside() -> None:
 
 
 def test_workspace_uses_the_flange_rotation() -> None:
-    box = WorkspaceBox()
+    box = BOX
     Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # flange x axis = base y axis
     xi = np.array([0.05, 0, 0, 0, 0, 0])
     at_y_face = _pose((0.0, 0.799, 0.4), Rz)
@@ -166,9 +181,145 @@ def test_workspace_uses_the_flange_rotation() -> None:
 
 
 def test_workspace_box_distance() -> None:
-    box = WorkspaceBox()
+    box = BOX
     assert box.contains((0, 0, 0)) and not box.contains((0, 0, 1.0))
     assert box.distance((0, 0, 1.0)) == pytest.approx(0.1)
+    # the default: box and reach sphere (0.7 m about the shoulder at z = 0.267 m)
+    ws = WorkspaceBox()
+    assert ws.contains((0.0, 0.6, 0.267)) and not ws.contains((0.6, 0.6, 0.267))  # a corner, out of reach
+    assert ws.distance((0.6, 0.6, 0.267)) == pytest.approx(np.hypot(0.6, 0.6) - 0.7)
+    assert ws.distance((0.0, 0.3, -0.05)) == pytest.approx(0.05)  # below the mounting plane
+
+
+def test_paper_poses_flange_and_camera_are_inside_the_default_workspace() -> None:
+    """The recorded xArm6 poses (reference data) are inside the default box, camera included."""
+    from geoservo.robot.model import ArmModel, forward_kinematics
+    from geoservo.scenario import load_scenario
+
+    model, s = ArmModel.build(), load_scenario()
+    data = model.create_data()
+    cam = s.camera.T_flange_cam.translation
+    for q in [s.target_q, *(p.q for p in s.initial)]:
+        T = forward_kinematics(model, data, np.asarray(q)).matrix
+        assert CFG.workspace.contains(T[:3, 3]) and CFG.workspace.contains(T[:3, :3] @ cam + T[:3, 3])
+        # and moving on at full speed for the look-ahead does not trip it
+        xi = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        np.testing.assert_array_equal(
+            check_workspace(T, xi, CFG.lookahead_s, CFG.workspace, [[0, 0, 0], cam]), xi
+        )
+
+
+def test_workspace_guards_the_camera_too() -> None:
+    """The flange stays inside but a camera 0.1 m ahead of it would leave: refused."""
+    box = BOX
+    T = _pose((0.7, 0.0, 0.4))  # flange 0.1 m from the +x face
+    xi = np.array([0.1, 0, 0, 0, 0, 0])  # 0.05 m in the 0.5 s look-ahead
+    assert np.array_equal(check_workspace(T, xi, 0.5, box), xi)  # flange only: fine
+    cam = [[0.0, 0.0, 0.0], [0.08, 0.0, 0.0]]  # camera 8 cm ahead along flange x
+    np.testing.assert_array_equal(check_workspace(T, xi, 0.5, box, cam), 0)
+    # rotation alone swings the camera: w x r = (0, 0, 1) x (0.08, 0, 0) = (0, 0.08, 0) m/s
+    T2 = _pose((0.0, 0.77, 0.4))
+    spin = np.array([0, 0, 0, 0, 0, 1.0])
+    np.testing.assert_array_equal(check_workspace(T2, spin, 0.5, box), spin)
+    np.testing.assert_array_equal(check_workspace(T2, spin, 0.5, box, cam), 0)
+
+
+def test_joint_limit_scale_ramps_to_zero_before_the_limit() -> None:
+    cfg = SafetyConfig(joint_margin=0.05, joint_slow_zone=0.25)
+    lo, hi = -np.ones(6), np.ones(6)
+    fast = np.full(6, 0.0)
+    fast[2] = cfg.joint_speed_limit
+    # far from the limit: untouched
+    assert joint_limit_scale(np.zeros(6), fast, lo, hi, cfg) == (1.0, None)
+    # half-way through the slow zone: half speed, joint 3 named
+    q = np.zeros(6)
+    q[2] = 1.0 - 0.05 - 0.125
+    s, j = joint_limit_scale(q, fast, lo, hi, cfg)
+    assert s == pytest.approx(0.5) and j == 2
+    # inside the margin: no motion towards the limit, but away from it is free
+    q[2] = 0.97
+    assert joint_limit_scale(q, fast, lo, hi, cfg)[0] == 0.0
+    assert joint_limit_scale(q, -fast, lo, hi, cfg) == (1.0, None)
+    # the allowed speed, not the commanded one, is what is bounded
+    s, _ = joint_limit_scale(np.array([0, 0, 0.9, 0, 0, 0]), 10 * fast, lo, hi, cfg)
+    assert s * 10 * cfg.joint_speed_limit == pytest.approx(cfg.joint_speed_limit * (0.1 - 0.05) / 0.25)
+
+
+def test_singularity_scale() -> None:
+    cfg = SafetyConfig(singular_sigma=0.05)
+    J = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, 0.02])
+    s, sigma = singularity_scale(J, cfg)
+    assert sigma == pytest.approx(0.02) and s == pytest.approx(0.4)
+    assert singularity_scale(np.eye(6), cfg) == (1.0, pytest.approx(1.0))
+
+
+@pytest.mark.parametrize("rate_hz", [250.0, 100.0])
+def test_accel_limit_in_physical_units_at_250_and_100_hz(rate_hz: float) -> None:
+    """The same physical ramp (m/s^2, rad/s^2) at either loop rate."""
+    cfg = SafetyConfig(command_rate_hz=rate_hz)
+    clock = FakeClock()
+    mon = SafetyMonitor(cfg, clock)
+    want = np.array([1.0, 0, 0, 0, 0, 1.0])
+    dt = 1.0 / rate_hz
+    outs, ts = [], []
+    for _ in range(int(0.5 * rate_hz)):
+        clock.t += dt
+        outs.append(mon.filter(want).xi)
+        ts.append(clock.t)
+    v = np.linalg.norm(np.asarray(outs)[:, :3], axis=1)
+    w = np.linalg.norm(np.asarray(outs)[:, 3:], axis=1)
+    a_lin = np.diff(np.concatenate([[0.0], v])) / dt
+    a_ang = np.diff(np.concatenate([[0.0], w])) / dt
+    assert a_lin.max() <= cfg.linear_accel_limit * (1 + 1e-9)
+    assert a_ang.max() <= cfg.angular_accel_limit * (1 + 1e-9)
+    # 0.05 m/s at 0.25 m/s^2: full speed after 0.2 s, at either rate
+    t_full = ts[int(np.argmax(v >= cfg.linear_speed_limit - 1e-12))] - (ts[0] - dt)
+    assert t_full == pytest.approx(cfg.linear_speed_limit / cfg.linear_accel_limit, abs=dt + 1e-9)
+    assert v.max() == pytest.approx(cfg.linear_speed_limit)
+
+
+def test_accel_limit_ignores_a_late_command_gap() -> None:
+    """A late command may change by at most one period's worth (not the whole gap's)."""
+    cfg = SafetyConfig()
+    clock = FakeClock()
+    mon = SafetyMonitor(cfg, clock)
+    clock.t += 0.01
+    first = mon.filter(np.array([1.0, 0, 0, 0, 0, 0])).xi
+    clock.t += 0.04  # 4 periods late (inside the 5-period watchdog)
+    second = mon.filter(np.array([1.0, 0, 0, 0, 0, 0])).xi
+    assert np.linalg.norm(second - first) == pytest.approx(cfg.linear_accel_limit * 0.01)
+
+
+def test_safety_table_parsing() -> None:
+    cfg = safety_config(
+        {
+            "linear_speed_limit": 0.03,
+            "workspace_lower": [-0.5, -0.5, 0.05],
+            "workspace_upper": [0.5, 0.5, 0.6],
+            "tcp_offset": [0, 0, 0.1, 0, 0, 0],
+            "payload_kg": 0.3,
+            "reduced_mode": False,
+            "collision_sensitivity": 2,
+            "command_rate_hz": None,  # not given: keeps the base value
+        }
+    )
+    assert cfg.linear_speed_limit == 0.03 and cfg.command_rate_hz == 100.0
+    assert cfg.workspace.lower == (-0.5, -0.5, 0.05) and cfg.workspace.upper == (0.5, 0.5, 0.6)
+    assert cfg.tcp_offset == (0, 0, 0.1, 0, 0, 0) and cfg.payload_kg == 0.3
+    assert cfg.reduced_mode is False and cfg.collision_sensitivity == 2
+    # layers: a later source overrides only what it gives
+    top = safety_config({"payload_kg": 0.5}, cfg)
+    assert top.payload_kg == 0.5 and top.linear_speed_limit == 0.03
+    for bad, match in [
+        ({"max_speed": 1}, r"unknown key\(s\) \['max_speed'\]"),
+        ({"linear_speed_limit": "fast"}, "safety.linear_speed_limit: expected a number"),
+        ({"tcp_offset": [0, 0, 100, 0, 0, 0]}, "looks like mm"),
+        ({"workspace_lower": [1, 1, 1]}, "lower < upper"),
+        ({"reduced_mode": 1}, "safety.reduced_mode: expected true or false"),
+        ({"collision_sensitivity": 9}, "integer 0-5"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            safety_config(bad)
 
 
 def test_clip_torque() -> None:
@@ -204,13 +355,14 @@ def test_monitor_chain_ramps_within_limits() -> None:
     mon = SafetyMonitor(CFG, clock)
     want = np.array([1.0, 0, 0, 0, 0, 1.0])
     outs = []
-    for _ in range(10):
-        clock.t += 0.05
+    for _ in range(40):
+        clock.t += 0.01
         outs.append(mon.filter(want).xi)
     outs_a = np.asarray(outs)
     steps = np.diff(np.vstack([np.zeros(6), outs_a]), axis=0)
-    assert np.all(np.linalg.norm(steps[:, :3], axis=1) <= CFG.max_linear_delta + 1e-12)
-    assert np.all(np.linalg.norm(steps[:, 3:], axis=1) <= CFG.max_angular_delta + 1e-12)
+    dv, dw = CFG.max_delta(0.01)
+    assert np.all(np.linalg.norm(steps[:, :3], axis=1) <= dv + 1e-12)
+    assert np.all(np.linalg.norm(steps[:, 3:], axis=1) <= dw + 1e-12)
     assert np.all(np.linalg.norm(outs_a[:, :3], axis=1) <= CFG.linear_speed_limit + 1e-12)
     assert np.all(np.linalg.norm(outs_a[:, 3:], axis=1) <= CFG.angular_speed_limit + 1e-12)
     # it reaches the limit after enough steps, pointing where asked
@@ -223,10 +375,10 @@ def test_monitor_watchdogs() -> None:
     clock.t += 10.0
     mon.check_watchdogs()  # nothing armed yet: no camera, no command
     mon.filter(np.zeros(6))
-    clock.t += 0.45
-    mon.filter(np.zeros(6))  # 450 ms < 100 + 400 ms
-    clock.t += 0.55
-    with pytest.raises(WatchdogTripped, match="loop-period"):
+    clock.t += 0.045
+    mon.filter(np.zeros(6))  # 45 ms < 5 periods of 10 ms
+    clock.t += 0.055
+    with pytest.raises(WatchdogTripped, match="loop-period watchdog tripped: last fed 55 ms ago, limit 50 ms"):
         mon.filter(np.zeros(6))
     mon.reset()
     mon.feed_depth(index=1)
@@ -241,6 +393,6 @@ def test_monitor_watchdogs() -> None:
 
 def test_monitor_workspace_zeroes() -> None:
     mon = SafetyMonitor(CFG, FakeClock())
-    out = mon.filter(np.array([0.01, 0, 0, 0, 0, 0]), None, _pose((0.8, 0.0, 0.4)))
+    out = mon.filter(np.array([0.01, 0, 0, 0, 0, 0]), None, _pose((0.65, 0.0, 0.3)))
     np.testing.assert_array_equal(out.xi, 0)
     assert out.binding == "workspace"
