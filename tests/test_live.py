@@ -57,7 +57,18 @@ def taught(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+_MODEL = ArmModel.build()
+_KIN = _MODEL.create_data()
+
+
+def model_fk(q: np.ndarray) -> np.ndarray:
+    """The controller's kinematics in the fake: the model's (0.5 mm from the recorded poses)."""
+    return forward_kinematics(_MODEL, _KIN, q).matrix
+
+
 def xarm_hooks(**fake: Any) -> tuple[list[FakeXArmAPI], Hooks]:
+    fake.setdefault("forward_kinematics", model_fk)
+    fake.setdefault("q", tuple(INITIAL_Q["pose1"]))
     made, factory = fake_factory(**fake)
     return made, Hooks(api_factory=factory, xarm_sleep=lambda s: None)
 
@@ -221,8 +232,8 @@ def test_dry_run_sends_no_motion(taught: Path, tmp_path: Path) -> None:
     rc = xarm_servo(taught, tmp_path / "out", hooks, "--dry-run", "--max-time", "0.3")
     assert rc == 1  # the arm does not move, so it cannot converge
     (api,) = made
-    assert "get_joint_states" in api.names() and "set_mode" in api.names()
-    assert all(s == [0.0] * 6 for s in sent_speeds(api))  # only stops
+    assert "get_joint_states" in api.names() and "set_mode" not in api.names()
+    assert sent_speeds(api) == []  # a dry run sends nothing, not even a stop
     assert api.velocity == [0.0] * 6 and not api.connected
     s = summary_of(tmp_path / "out")
     assert s["dry_run"] and s["drive"] == "velocity" and s["error"] is None

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from geoservo.hardware.errors import HardwareError, MissingExtraError
+from geoservo.hardware.errors import HardwareError, MissingExtraError, SafetyError
 from geoservo.scenario import MODES, ScenarioError
 
 _CAMERA_HELP = (
@@ -174,7 +174,7 @@ def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
         result = teach_live(opts, _hooks(kwargs))
     except (ScenarioError, MissingExtraError) as exc:
         return _error(_one_line(exc))
-    except HardwareError as exc:
+    except (HardwareError, SafetyError) as exc:
         sys.stderr.write(f"geoservo: error: {_one_line(exc)}\n")
         return 1
     p = result.pose.translation
@@ -230,7 +230,7 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         outcome = servo_live(opts, _hooks(kwargs), on_status=_status_printer(args.quiet))
     except (ScenarioError, MissingExtraError) as exc:
         return _error(_one_line(exc))
-    except HardwareError as exc:
+    except (HardwareError, SafetyError) as exc:
         sys.stderr.write(f"geoservo: error: {_one_line(exc)}\n")
         return 1
     if outcome.content["runs"]:

@@ -999,6 +999,8 @@ def servo_live(
     more: dict[str, Any] = {
         "signal": signal_name,
         "stop_failures": [f"{type(e).__name__}: {e}" for e in stop_failures],
+        "limits_hit": dict(guard.limits_hit),
+        "last_limit_reason": guard.last_reason or None,
         "safety": {
             "command_rate_hz": safety.command_rate_hz,
             "servo_rate_hz": settings.servo_rate_hz,

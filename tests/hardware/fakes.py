@@ -239,6 +239,12 @@ class FakeXArmAPI:
         for cb in list(self._callbacks["connect"]):
             cb({"connected": False, "reported": False})
 
+    def velocity_at(self, t: float) -> list[float]:
+        """The velocity the controller executes at time ``t``: zero once ``duration`` expired."""
+        if self.state != 0 or t > self._velocity_until:
+            return [0.0] * 6
+        return list(self.velocity)
+
     def release_blocked(self) -> None:
         """Let blocked calls return (test teardown)."""
         self._release.set()

@@ -378,7 +378,9 @@ def test_monitor_watchdogs() -> None:
     clock.t += 0.045
     mon.filter(np.zeros(6))  # 45 ms < 5 periods of 10 ms
     clock.t += 0.055
-    with pytest.raises(WatchdogTripped, match="loop-period watchdog tripped: last fed 55 ms ago, limit 50 ms"):
+    with pytest.raises(
+        WatchdogTripped, match="loop-period watchdog tripped: last fed 55 ms ago, limit 50 ms"
+    ):
         mon.filter(np.zeros(6))
     mon.reset()
     mon.feed_depth(index=1)

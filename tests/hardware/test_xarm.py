@@ -23,7 +23,7 @@ from geoservo.hardware.xarm import (
 )
 from geoservo.lie import SE3
 
-from .fakes import FakeXArmAPI, fake_factory
+from .fakes import READ_ONLY, FakeXArmAPI, fake_factory
 
 SETUP = [
     "__init__",
@@ -123,7 +123,9 @@ def test_reduced_mode_set_from_the_limits_and_restored() -> None:
     assert r[0] is False and r[5] is False and r[2] == 1000.0 and r[3] == 3.14
     assert r[1] == [750, -750, 750, -750, 900, -200]
     names = made[0].names()
-    assert names.index("vc_set_cartesian_velocity") < names.index("set_reduced_mode", names.index("set_mode", 6) + 1)
+    assert names.index("vc_set_cartesian_velocity") < names.index(
+        "set_reduced_mode", names.index("set_mode", 6) + 1
+    )
     assert before is not None
 
 
@@ -131,9 +133,7 @@ def test_firmware_too_old_is_refused() -> None:
     backend, made = make(version=(1, 7, 3))
     with pytest.raises(XArmError, match=r"firmware 1\.7\.3 is too old.*1\.8\.0.*duration"):
         backend.connect()
-    assert set(made[0].names()) <= {"__init__", "register_error_warn_changed_callback",
-                                    "register_connect_changed_callback", "release_error_warn_changed_callback",
-                                    "release_connect_changed_callback", "disconnect"}  # fmt: skip
+    assert set(made[0].names()) <= READ_ONLY  # refused before anything was written
     # 1.8.x: duration works, get_joint_states does not: read with get_servo_angle
     backend, made = make(version=(1, 8, 6))
     with backend:
@@ -286,8 +286,7 @@ def test_sdk_error_code_becomes_xarm_error() -> None:
     msg = str(err)
     assert "code 1" in msg and "error_code=24" in msg and "speed exceeds limit" in msg
     assert "Hint:" in msg
-    with pytest.raises(XArmError):
-        backend.disconnect()  # the zero-velocity command fails too: raised after disconnect
+    backend.disconnect()  # the zero-velocity stop fails too (state 4): emergency_stop, not a new error
     assert "emergency_stop" in made[0].names()  # the fallback stop
     assert made[0].names()[-1] == "disconnect" and not made[0].connected
 
@@ -335,9 +334,7 @@ def test_missing_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(MissingExtraError) as info:
         XArmBackend(XArmConfig(ip="1.2.3.4"))
     assert isinstance(info.value, ImportError)
-    assert str(info.value) == (
-        "the xArm backend needs the 'xarm' extra: pip install 'geoservo[xarm]'"
-    )
+    assert str(info.value) == ("the xArm backend needs the 'xarm' extra: pip install 'geoservo[xarm]'")
     assert info.value.extra == "xarm"
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from types import TracebackType
 
@@ -99,6 +100,10 @@ class GuardedArm(Device):
         self.dry_run_log: list[tuple[FloatArray, str]] = []
         #: failures while stopping, logged beside the error that caused the stop.
         self.stop_failures: list[BaseException] = []
+        #: how often each limit bound a command ("accel", "workspace", "joint_limit", ...).
+        self.limits_hit: Counter[str] = Counter()
+        #: the last slow-down reason logged (empty when none).
+        self.last_reason = ""
         self._last_reason = ""
 
     def _new_monitor(self) -> SafetyMonitor:
@@ -237,6 +242,10 @@ class GuardedArm(Device):
             raise
         self.last_command = lim
         reason = self.monitor.reason
+        if lim.binding != "none":
+            self.limits_hit.update(lim.binding.split("+"))
+        if reason:
+            self.last_reason = reason
         if reason != self._last_reason:
             if reason:
                 self.log.warning("slowing down: %s", reason)

@@ -631,7 +631,9 @@ class XArmBackend(Device):
 
     def _read_tcp_offset(self, api: Any) -> None:
         offset = getattr(api, "tcp_offset", None)
-        if self.safety.tcp_offset is not None:
+        if self.safety.tcp_offset is not None and self.config.dry_run:
+            logger.info("dry run: would write the TCP offset %s (m, rad)", self.safety.tcp_offset)
+        if self.safety.tcp_offset is not None and not self.config.dry_run:
             off = self.safety.tcp_offset
             self.T_flange_tcp = SE3.from_xyz_rpy(off[:3], off[3:]).matrix
         elif offset is not None and len(offset) >= 6:
@@ -862,7 +864,8 @@ class XArmBackend(Device):
 
         After a controller error (the arm already stopped itself, state 4) the
         zero-velocity command cannot succeed: ``emergency_stop()`` is issued
-        once instead and nothing is raised. A dry run sends nothing.
+        once instead and nothing is raised (the controller error is the cause,
+        reported where it was met). A dry run sends nothing.
         """
         if self._api is None or self.config.dry_run:
             return
@@ -871,11 +874,23 @@ class XArmBackend(Device):
             if not self._estopped:
                 self.emergency_stop()
             return
+        if fault is not None and not self.connected:
+            if self._estopped:
+                return  # already tried and reported once
+            self.emergency_stop()
+            raise XArmError(
+                "stop",
+                -1,
+                detail="the link is down: no stop could be sent; the controller stops the arm "
+                f"{self.safety.command_duration_s:.2f} s after the last command (duration)",
+            )
         try:
             self._send_speeds([0.0] * 6, "vc_set_cartesian_velocity(zero)")
         except XArmError as first:
             logger.error("zero-velocity command failed (%s); issuing emergency_stop()", first)
             self.emergency_stop()
+            if first.error_code:  # a controller error: the controller has stopped the arm (state 4)
+                return
             first.hint = (first.hint + "; " if first.hint else "") + "emergency_stop() was issued"
             raise
 
