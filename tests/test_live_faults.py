@@ -47,16 +47,33 @@ def model_jacobian(q: np.ndarray) -> np.ndarray:
 
 
 class VirtualPacer:
-    """The loop's clock: ``wait`` advances time instead of sleeping."""
+    """The loop's clock: ``wait`` advances time instead of sleeping.
+
+    It holds a period like :class:`geoservo.servo.RealTimePacer`: time spent in
+    the step (the fake's request latency, :meth:`advance`) counts against it,
+    and a step that overran starts the next one at once.
+    """
 
     def __init__(self) -> None:
         self.t = 1000.0
+        self._next: float | None = None
+        self.overruns = 0
+        self.waits: list[float] = []
 
     def now(self) -> float:
         return self.t
 
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
     def wait(self, duration: float) -> None:
-        self.t += duration
+        self.waits.append(self.t)
+        self._next = self.t + duration if self._next is None else self._next + duration
+        if self._next > self.t:
+            self.t = self._next
+        else:
+            self.overruns += 1
+            self._next = self.t
 
 
 def cli(*argv: str | Path, hooks: Hooks | None = None) -> int:
@@ -83,7 +100,7 @@ class Rig:
         fake.setdefault("forward_kinematics", model_fk)
         fake.setdefault("jacobian", model_jacobian)
         fake.setdefault("joint_limits", (MODEL.lower_limits, MODEL.upper_limits))
-        self.made, factory = fake_factory(clock=self.pacer.now, **fake)
+        self.made, factory = fake_factory(clock=self.pacer.now, advance=self.pacer.advance, **fake)
         rig = self
 
         def frame_hook(k: int, run: RunLog) -> None:
@@ -460,7 +477,7 @@ def test_controller_is_read_and_commanded_at_100_hz_while_the_law_runs_at_250(
     t_read = np.array([c.t for c in api.calls if c.name == "get_joint_states"])
     span = t_cmd[-2] - t_cmd[0]
     assert (len(t_cmd) - 2) / span == pytest.approx(100.0, rel=0.03)
-    assert np.diff(t_cmd[:-2]).min() >= 0.008 - 1e-9  # never two commands within one 250 Hz step
+    assert np.diff(t_cmd[:-3]).min() >= 0.008 - 1e-9  # never two commands within one 250 Hz step
     assert (len(t_read) - 2) / (t_read[-2] - t_read[0]) == pytest.approx(100.0, rel=0.03)
     s = assert_whole(tmp_path)
     assert s["safety"]["servo_rate_hz"] == 250.0 and s["safety"]["command_rate_hz"] == 100.0
@@ -525,3 +542,34 @@ def test_safety_settings_layers_and_teach_is_read_only(taught: Path, tmp_path: P
     assert rig.servo(target, tmp_path / "bad", "--max-speed", "20") == 2
     assert "looks like mm/s" in error_line(capsys)
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("command_rate", [100.0, 250.0])
+def test_the_command_rate_the_controller_sustains(taught: Path, tmp_path: Path, command_rate: float) -> None:
+    """The fake's latency model: each blocking request takes 2.5 ms (an assumed LAN round trip).
+
+    A read and a command per controller period: at 250 Hz that is 5 ms of
+    requests in a 4 ms period, so neither the commands (112 Hz) nor the 250 Hz
+    law (222 Hz) hold their rate; at 100 Hz it is 5 ms in 10 ms (the link busy half the
+    time) and both do, the read and the command in different law steps.
+    """
+    rig = Rig(latency_s=0.0025)
+    out = tmp_path / "out"
+    assert rig.servo(taught, out, "--max-time", "1", "--command-rate", str(command_rate)) == 1
+    cmds = [c.t for c in rig.api.velocity_calls()][:-2]  # without the two stops at the end
+    t0, t1 = cmds[0], cmds[-1]
+    command_hz = (len(cmds) - 1) / (t1 - t0)
+    law_hz = sum(t0 <= t < t1 for t in rig.pacer.waits) / (t1 - t0)
+    requests = sum(t0 <= c.t < t1 for c in rig.api.calls)
+    busy = requests * 0.0025 / (t1 - t0)  # fraction of the time the controller link is busy
+    print(
+        f"command {command_rate:.0f} Hz: got {command_hz:.1f} Hz, law {law_hz:.1f} Hz, busy {busy:.2f}, "
+        f"overruns {rig.pacer.overruns}"
+    )
+    if command_rate == 100.0:
+        assert command_hz == pytest.approx(100.0, rel=0.02) and law_hz == pytest.approx(250.0, rel=0.02)
+        assert rig.pacer.overruns == 0 and busy == pytest.approx(0.5, rel=0.05)
+    else:
+        # half the commands are lost and the law misses its period every other step
+        assert command_hz < 0.5 * 250.0 and law_hz < 0.9 * 250.0 and rig.pacer.overruns > 100
+    assert assert_whole(out)["error"] is None

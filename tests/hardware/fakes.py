@@ -21,6 +21,8 @@
   Faults to inject: :meth:`FakeXArmAPI.collide` (error C31, state 4),
   :meth:`FakeXArmAPI.kill_link`, ``block={"name": seconds}`` (a call that hangs
   as on a dead link), ``error_code=`` at start, ``version=`` of the firmware.
+  ``latency_s`` (with ``advance``, the virtual clock's) is the time each
+  blocking request takes (round trip and controller processing).
   With ``jacobian=`` the fake integrates the commanded tool twist into the
   joint angles on its clock, and raises C23 when a joint passes ``joint_limits``.
   Every call is recorded in ``calls``.
@@ -102,6 +104,8 @@ class FakeXArmAPI:
         joint_limits: tuple[Sequence[float], Sequence[float]] | None = None,
         tcp_offset: Sequence[float] = (0.0,) * 6,
         position_offset_mm: Sequence[float] = (0.0, 0.0, 0.0),
+        latency_s: float = 0.0,
+        advance: Callable[[float], None] | None = None,
     ) -> None:
         self.port = port
         self.is_radian = is_radian
@@ -110,6 +114,8 @@ class FakeXArmAPI:
         self.raise_on = dict(raise_on or {})
         self.block = dict(block or {})
         self.clock = clock
+        self.latency_s = latency_s
+        self._advance = advance
         self.report_period_s = report_period_s
         self._true_error = error_code
         self._true_warn = warn_code
@@ -252,6 +258,8 @@ class FakeXArmAPI:
     # -- helpers --
     def _record(self, name: str, *args: Any, **kwargs: Any) -> int | None:
         self.calls.append(Call(name, args, kwargs, self.clock()))
+        if self.latency_s and self._advance is not None:
+            self._advance(self.latency_s)  # a blocking request: one round trip to the controller
         if name in self.block:
             self._release.wait(self.block.pop(name))
         self._tick()

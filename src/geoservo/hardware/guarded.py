@@ -317,12 +317,14 @@ class DecimatedArm:
     """Talks to the arm controller at ``rate_hz`` while the law runs at its own rate.
 
     The servo loop reads the state and sends a command every law step (e.g.
-    250 Hz); this wrapper reads the arm and forwards the latest command only
-    once per period of ``rate_hz`` (e.g. 100 Hz, what the xArm controller
-    sustains: one read and one command per period). Between two reads the
-    state is predicted from the last one, ``q + qd (t - t_read)``, so the
-    law's own reference model (velocity drive) keeps integrating at the law
-    rate. ``stop`` and torque commands are always forwarded.
+    250 Hz); this wrapper reads the arm once per period of ``rate_hz`` (e.g.
+    100 Hz, what the xArm controller sustains) and forwards the latest
+    command once per period, in the law step after the read, so that no law
+    step waits for two blocking requests (at a command rate as fast as the
+    law, both go in the same step). Between two reads the state is
+    predicted from the last one, ``q + qd (t - t_read)``, so the law's own
+    reference model (velocity drive) keeps integrating at the law rate.
+    ``stop`` and torque commands are always forwarded.
 
     Args:
         arm: the arm (normally a :class:`GuardedArm`).
@@ -338,7 +340,8 @@ class DecimatedArm:
         self.drives: frozenset[str] = frozenset(arm.drives)
         self._clock = clock
         self._next: float | None = None
-        self._due = False
+        self._read_this_step = False
+        self._send_pending = False
         self._state: JointState | None = None
         self._t_read = 0.0
         self.reads = 0
@@ -369,7 +372,10 @@ class DecimatedArm:
             self._state = self.arm.read_joint_state()
             self._t_read = now
             self.reads += 1
-            self._due = True
+            # a read while the last period's command is still unsent (the command
+            # rate is as fast as the law): send in this step, not the next
+            self._read_this_step = not self._send_pending
+            self._send_pending = True
             if self._next is None or now - self._next > self.period:
                 self._next = now + self.period  # late: restart the schedule
             else:
@@ -379,9 +385,12 @@ class DecimatedArm:
         return JointState(t=s.t + (now - self._t_read), q=s.q + s.qd * (now - self._t_read), qd=s.qd)
 
     def send_body_velocity(self, xi: FloatArray) -> None:
-        """Forward the twist if this law step read the arm (once per controller period)."""
-        if self._due or self._state is None:
-            self._due = False
+        """Forward the twist once per controller period, in the law step after the read."""
+        if self._read_this_step:
+            self._read_this_step = False
+            return
+        if self._send_pending:
+            self._send_pending = False
             self.arm.send_body_velocity(xi)
             self.sends += 1
 
