@@ -606,9 +606,7 @@ class XArmBackend(Device):
                 hint="geoservo drives the xArm6 only",
                 detail=f"the arm reports {axis} axes, geoservo's model has 6",
             )
-        code, value = _run_with_timeout(api.get_err_warn_code, self.safety.call_timeout_s)
-        if _to_int(code) != 0:
-            raise self._error("get_err_warn_code()", _to_int(code))
+        value = self._call("get_err_warn_code()", api.get_err_warn_code)
         err, warn = _to_int(value[0]) or 0, _to_int(value[1]) or 0
         if err or warn:
             if not self.config.clear_errors or self.config.dry_run:
