@@ -456,7 +456,8 @@ def test_reduced_mode_written_and_restored_around_a_run(taught: Path, tmp_path: 
             seen["during"] = list(r.api.reduced)
 
     rig2 = Rig(on_frame=look)
-    assert rig2.servo(taught, tmp_path, "--max-time", "0.3", "--max-speed", "0.03") == 1
+    flags = ("--max-speed", "0.03", "--collision-sensitivity", "5")
+    assert rig2.servo(taught, tmp_path, "--max-time", "0.3", *flags) == 1
     during = seen["during"]
     assert during[0] is True and during[2] == pytest.approx(30.0 * 1.25)
     assert during[1] == [650, -650, 650, -650, 750, 0]
@@ -464,6 +465,8 @@ def test_reduced_mode_written_and_restored_around_a_run(taught: Path, tmp_path: 
     np.testing.assert_allclose(during[4][:12:2], lo + 0.025)
     np.testing.assert_allclose(during[4][1:12:2], hi - 0.025)
     assert rig2.api.reduced == before
+    sens = [c.args[0] for c in rig2.api.calls if c.name == "set_collision_sensitivity"]
+    assert sens == [5, 3] and rig2.api.collision_sensitivity == 3  # set for the run, then restored
     assert_stopped(rig2.api)
 
 
@@ -549,8 +552,8 @@ def test_the_command_rate_the_controller_sustains(taught: Path, tmp_path: Path, 
     """The fake's latency model: each blocking request takes 2.5 ms (an assumed LAN round trip).
 
     A read and a command per controller period: at 250 Hz that is 5 ms of
-    requests in a 4 ms period, so neither the commands (112 Hz) nor the 250 Hz
-    law (222 Hz) hold their rate; at 100 Hz it is 5 ms in 10 ms (the link busy half the
+    requests in a 4 ms period, so neither the commands nor the 250 Hz law
+    hold their rate; at 100 Hz it is 5 ms in 10 ms (the link busy half the
     time) and both do, the read and the command in different law steps.
     """
     rig = Rig(latency_s=0.0025)

@@ -194,6 +194,10 @@ class FakeXArmAPI:
         return self._collision_sensitivity
 
     @property
+    def self_collision_params(self) -> list[Any]:
+        return [self.self_collision, 0, []]
+
+    @property
     def realtime_joint_speeds(self) -> list[float]:
         return list(self.qd)
 

@@ -398,3 +398,19 @@ def test_monitor_workspace_zeroes() -> None:
     out = mon.filter(np.array([0.01, 0, 0, 0, 0, 0]), None, _pose((0.65, 0.0, 0.3)))
     np.testing.assert_array_equal(out.xi, 0)
     assert out.binding == "workspace"
+
+
+def test_scenario_safety_table() -> None:
+    import tomllib
+    from importlib import resources
+
+    from geoservo.scenario import ScenarioError, parse_scenario
+
+    base = tomllib.loads((resources.files("geoservo") / "scenarios" / "paper.toml").read_text())
+    s = parse_scenario({**base, "safety": {"linear_speed_limit": 0.02, "workspace_upper": [0.5, 0.5, 0.6]}})
+    assert s.safety.linear_speed_limit == 0.02 and s.safety.workspace.upper == (0.5, 0.5, 0.6)
+    assert parse_scenario(base).safety == SafetyConfig()
+    with pytest.raises(ScenarioError, match=r"safety: unknown key\(s\) \['speed'\]"):
+        parse_scenario({**base, "safety": {"speed": 1.0}})
+    with pytest.raises(ScenarioError, match=r"safety\.payload_kg must be 0-5 kg"):
+        parse_scenario({**base, "safety": {"payload_kg": 28.0}})

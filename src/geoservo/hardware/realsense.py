@@ -91,14 +91,19 @@ class RealSenseConfig:
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
             raise ValueError(
-                f"realsense width/height/fps must be positive, got {self.width}x{self.height} @ {self.fps}"
+                f"realsense width/height/fps must be positive, got "
+                f"{self.width}x{self.height} @ {self.fps}"
             )
         if self.timeout_ms <= 0:
             raise ValueError(f"realsense.timeout_ms must be positive, got {self.timeout_ms}")
         if self.hole_filling_mode not in (0, 1, 2):
-            raise ValueError(f"realsense.hole_filling_mode must be 0, 1 or 2, got {self.hole_filling_mode}")
+            raise ValueError(
+                f"realsense.hole_filling_mode must be 0, 1 or 2, got {self.hole_filling_mode}"
+            )
         if self.timestamp not in ("device", "host"):
-            raise ValueError(f"realsense.timestamp must be 'device' or 'host', got {self.timestamp!r}")
+            raise ValueError(
+                f"realsense.timestamp must be 'device' or 'host', got {self.timestamp!r}"
+            )
 
 
 def _load_rs() -> ModuleType:
@@ -245,7 +250,9 @@ class RealSenseCamera(Device):
         try:
             frames = self._pipeline.wait_for_frames(self.config.timeout_ms)
         except RuntimeError as exc:
-            raise TimeoutError(f"no RealSense frame within {self.config.timeout_ms} ms: {exc}") from exc
+            raise TimeoutError(
+                f"no RealSense frame within {self.config.timeout_ms} ms: {exc}"
+            ) from exc
         t_host = self._clock()
         frame = frames.get_depth_frame()
         if not frame:

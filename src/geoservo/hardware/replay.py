@@ -92,7 +92,8 @@ def _file_intrinsics(
 def _check_depth_dtype(arr: NDArray[Any], path: Path, key: str) -> None:
     if arr.dtype != np.uint16 and not np.issubdtype(arr.dtype, np.floating):
         raise RecordingError(
-            f"{path}: key '{key}' has dtype {arr.dtype}; expected uint16 (z16 units) or float metres"
+            f"{path}: key '{key}' has dtype {arr.dtype}; "
+            "expected uint16 (z16 units) or float metres"
         )
 
 
@@ -127,8 +128,12 @@ def _load_file(path: Path, default: CameraIntrinsics, depth_scale: float) -> lis
             if "poses" in keys:
                 poses = np.asarray(data["poses"], dtype=np.float64)
                 if poses.shape != (k, 4, 4):
-                    raise RecordingError(f"{path}: key 'poses' must be ({k}, 4, 4), got {poses.shape}")
-            intr, scale = _file_intrinsics(data, path, default, (depth.shape[1], depth.shape[2]), depth_scale)
+                    raise RecordingError(
+                        f"{path}: key 'poses' must be ({k}, 4, 4), got {poses.shape}"
+                    )
+            intr, scale = _file_intrinsics(
+                data, path, default, (depth.shape[1], depth.shape[2]), depth_scale
+            )
             return [
                 _Frame(
                     depth[i],
@@ -150,7 +155,9 @@ def _load_file(path: Path, default: CameraIntrinsics, depth_scale: float) -> lis
         if img.ndim != 2:
             raise RecordingError(f"{path}: key 'depth_image' must be (H, W), got shape {img.shape}")
         _check_depth_dtype(img, path, "depth_image")
-        intr, scale = _file_intrinsics(data, path, default, (img.shape[0], img.shape[1]), depth_scale)
+        intr, scale = _file_intrinsics(
+            data, path, default, (img.shape[0], img.shape[1]), depth_scale
+        )
         q1 = None
         if "q_vals" in keys:
             q1 = np.asarray(data["q_vals"], dtype=np.float64).reshape(-1)

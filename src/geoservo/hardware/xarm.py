@@ -171,18 +171,6 @@ JOINT_STATES_FIRMWARE: tuple[int, int, int] = (1, 9, 0)
 #: The controller-side reduced-mode speeds are this factor above the host limits,
 #: so that the host limiter binds first and the controller only catches a host fault.
 REDUCED_SPEED_MARGIN = 1.25
-#: SDK calls that only read (allowed in a dry run, and on an arm with an error).
-READ_CALLS = frozenset(
-    {
-        "get_version",
-        "get_err_warn_code",
-        "get_joint_states",
-        "get_servo_angle",
-        "get_position",
-        "get_reduced_states",
-        "get_state",
-    }
-)
 
 
 @dataclass(frozen=True)
@@ -373,6 +361,7 @@ class XArmBackend(Device):
         self._use_joint_states = True
         self._previous_reduced: ReducedState | None = None
         self._previous_collision_sensitivity: int | None = None
+        self._previous_self_collision: bool | None = None
         self._callbacks: list[tuple[str, Callable[[Any], None]]] = []
         #: firmware version read on connect, ``(major, minor, revision)``.
         self.firmware: tuple[int, int, int] | None = None
@@ -619,7 +608,7 @@ class XArmBackend(Device):
                     err,
                     warn,
                     hint=(hint_for(None, err) + "; " if err else "")
-                    + "fix the cause, then pass --clear-errors to clear it"
+                    + "fix the cause, then clear it (servo --clear-errors, or xArm Studio)"
                     + (" (a dry run never clears)" if self.config.dry_run else ""),
                     detail=f"the arm reports {what}; refusing to start",
                 )
@@ -662,6 +651,9 @@ class XArmBackend(Device):
                 sc.collision_sensitivity,
             )
         if sc.self_collision_detection is not None:
+            params = getattr(api, "self_collision_params", None)
+            if isinstance(params, list | tuple) and params:
+                self._previous_self_collision = bool(params[0])
             self._call(
                 "set_self_collision_detection",
                 api.set_self_collision_detection,
@@ -750,6 +742,12 @@ class XArmBackend(Device):
                 self._call("restore: set_collision_sensitivity", api.set_collision_sensitivity, cs)
             except XArmError as exc:
                 logger.error("restoring the collision sensitivity failed: %s", exc)
+        sc, self._previous_self_collision = self._previous_self_collision, None
+        if sc is not None:
+            try:
+                self._call("restore: set_self_collision_detection", api.set_self_collision_detection, sc)
+            except XArmError as exc:
+                logger.error("restoring the self-collision detection failed: %s", exc)
 
     def read_joint_state(self) -> JointState:
         """Latest joint angles (rad) and velocities (rad/s) of the 6 joints.
