@@ -320,7 +320,8 @@ def register(subparsers: Any) -> None:
             "default (the scenario's), SimPacer. xArm: velocity drive, real-time pacing, starts "
             "where it is. A replay camera loops. Writes OUT/summary.json, OUT/trajectories.npz "
             "and OUT/figures/. Exit 0 converged, 1 not converged or stopped by a failure, "
-            "2 bad input, 130 interrupted."
+            "2 bad input, 130 interrupted, 143 terminated (SIGTERM). Safety flags override the "
+            "target file's and the scenario's [safety] settings, only when given."
         ),
     )
     s.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")

@@ -8,9 +8,15 @@ Two functions back the ``geoservo teach`` and ``geoservo servo`` commands
   depth frame, and writes a **target file** (:func:`write_target`).
 - :func:`servo_live` runs Algorithm 1 through :func:`geoservo.servo.run_servo`,
   the same loop ``geoservo run`` uses, to the target file's ``pose``, with the
-  arm wrapped in :class:`~geoservo.hardware.guarded.GuardedArm` (speed limits,
-  workspace box, NaN stop, watchdogs, dry run) and the camera in
-  :class:`GuardedCamera` (feeds the depth watchdog on every frame). It writes
+  arm wrapped in :class:`~geoservo.hardware.guarded.GuardedArm` (speed,
+  acceleration, joint-limit and singularity limits, workspace for the flange
+  and the camera, NaN stop, watchdogs, dry run) and the camera in
+  :class:`GuardedCamera` (feeds the depth watchdog on every frame). On the
+  xArm the ``[safety]`` settings come from :func:`resolve_safety`, the
+  controller is read and commanded at ``command_rate_hz`` while the law runs
+  at its own rate (:class:`~geoservo.hardware.guarded.DecimatedArm`), the
+  model's FK is checked against the controller before the first command, and
+  SIGTERM stops the arm like Ctrl-C. It writes
   ``summary.json``, ``trajectories.npz`` and ``figures/`` (and a recording
   of the depth frames seen, with ``record``).
 
@@ -25,6 +31,9 @@ Target file (npz, the reference layout plus calibration):
   ``min_range max_range`` (m): the camera intrinsics
 - ``T_flange_cam`` (4, 4) hand-eye transform (camera optical frame in the flange frame), m
 - ``timestamp``: Unix time of the capture, s
+- ``safety_<key>`` (optional): ``[safety]`` settings stored with the target
+  (``teach --tcp-offset / --payload / --payload-com / --workspace``), applied
+  over the scenario's and under the command line's
 
 :func:`load_target` needs ``pose`` and one of ``depth_m`` / ``depth_image``
 (the reference files ``../shared/reference/*.npz`` qualify); ``q_vals`` is

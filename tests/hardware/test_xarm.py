@@ -387,3 +387,27 @@ def test_fake_matches_the_real_sdk_signatures() -> None:
         assert isinstance(inspect.getattr_static(XArmAPI, attr), property)
     init = inspect.signature(XArmAPI.__init__).parameters
     assert "is_radian" in init
+
+
+def test_firmware_read_from_the_version_string_when_not_reported() -> None:
+    """``version_number`` is (0, 0, 0) until parsed: fall back to get_version()'s string."""
+
+    class Unparsed(FakeXArmAPI):
+        @property
+        def version_number(self) -> tuple[int, ...]:
+            return (0, 0, 0)
+
+        @property
+        def version(self) -> str:
+            return "6,9,XI1303K20A1234,AC1300K20A0987,v1.7.4"
+
+    made: list[FakeXArmAPI] = []
+
+    def factory(ip: str, is_radian: bool = False) -> FakeXArmAPI:
+        made.append(Unparsed(ip, is_radian=is_radian))
+        return made[-1]
+
+    backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
+    with pytest.raises(XArmError, match=r"firmware 1\.7\.4 is too old"):
+        backend.connect()
+    assert "get_version" in made[0].names()

@@ -562,7 +562,8 @@ class XArmBackend(Device):
         version = _version_tuple(getattr(api, "version_number", None))
         if version is None:
             text = self._call("get_version()", api.get_version)
-            version = _version_tuple(re.findall(r"\d+", str(text))[:3])
+            found = re.findall(r"[vV]?(\d+)\.(\d+)\.(\d+)", str(text))  # "...,v2.3.0" as the SDK parses
+            version = _version_tuple(found[-1]) if found else None
         if version is None:
             raise XArmError("get_version()", None, detail="could not read the firmware version")
         self.firmware = version
