@@ -445,6 +445,10 @@ def test_dry_run_changes_no_state(taught: Path, tmp_path: Path) -> None:
     assert s["dry_run"] and s["error"] is None
     assert s["dry_run_commands"] >= 45  # 100 Hz for 0.5 s, each with its verdict
     assert s["dry_run_limited"] > 0  # the acceleration ramp at least
+    with np.load(tmp_path / "trajectories.npz") as traj:  # the stream it would have sent
+        twists, verdicts = traj["dry_run_twist"], traj["dry_run_binding"]
+    assert twists.shape == (s["dry_run_commands"], 6) and np.all(np.isfinite(twists))
+    assert verdicts[0] == "accel" and np.linalg.norm(twists[:, :3], axis=1).max() <= 0.05 + 1e-12
 
 
 def test_reduced_mode_written_and_restored_around_a_run(taught: Path, tmp_path: Path) -> None:

@@ -945,6 +945,15 @@ def servo_live(
                 recorder.add(gcam.last_frame, run.rows["q"][-1], run.rows["T_base_flange"][-1])
             if on_status is not None:
                 on_status(k, run)
+            if opts.dry_run and guard.dry_run_log:
+                xi, binding = guard.dry_run_log[-1]
+                log.warning(
+                    "dry run, frame %d: would send v = %s mm/s, w = %s rad/s (%s)",
+                    k,
+                    np.round(1e3 * xi[:3], 2).tolist(),
+                    np.round(xi[3:], 4).tolist(),
+                    "ok" if binding == "none" else f"limited by {binding}",
+                )
             if hooks.on_frame is not None:
                 hooks.on_frame(k, run)
 
@@ -1019,12 +1028,16 @@ def servo_live(
             "lookahead_s": safety.lookahead_s,
         },
     }
+    arrays: dict[str, np.ndarray] = {}
     if opts.dry_run:
         bindings = [b for _, b in guard.dry_run_log]
         more["dry_run_commands"] = len(bindings)
         more["dry_run_limited"] = sum(b != "none" for b in bindings)
+        if bindings:
+            arrays["dry_run_twist"] = np.asarray([xi for xi, _ in guard.dry_run_log])
+            arrays["dry_run_binding"] = np.asarray(bindings)
     outcome = _write_outputs(
-        opts, scenario, target_file, run, start_q, error, interrupted, wall, recorder, more
+        opts, scenario, target_file, run, start_q, error, interrupted, wall, recorder, more, arrays
     )
     outcome.signal = signal_name
     outcome.stop_failures = stop_failures
@@ -1043,6 +1056,7 @@ def _write_outputs(
     wall: float,
     recorder: Recorder | None,
     more: dict[str, Any] | None = None,
+    arrays: dict[str, np.ndarray] | None = None,
 ) -> ServoOutcome:
     out = Path(opts.out)
     converged = bool(run is not None and run.converged and error is None and not interrupted)
@@ -1071,6 +1085,7 @@ def _write_outputs(
         traj: dict[str, np.ndarray] = {"target_depth": target_file.depth_m.astype(np.float32)}
         traj["T_base_flange_target"] = target_file.target_pose().matrix
         traj.update(run.arrays())
+        traj.update(arrays or {})
         write_trajectories(out / "trajectories.npz", traj)
         written.append(out / "trajectories.npz")
         if opts.figures:
