@@ -411,3 +411,17 @@ def test_firmware_read_from_the_version_string_when_not_reported() -> None:
     with pytest.raises(XArmError, match=r"firmware 1\.7\.4 is too old"):
         backend.connect()
     assert "get_version" in made[0].names()
+
+
+def test_sdk_callbacks_registered_on_connect_and_released_on_disconnect() -> None:
+    backend, made = make()
+    with backend:
+        api = made[0]
+        assert len(api._callbacks["error_warn"]) == 1 and len(api._callbacks["connect"]) == 1
+        assert backend.fault is None
+        api._callbacks["error_warn"][0]({"error_code": 31, "warn_code": 0})  # the report thread
+        assert backend.fault is not None and backend.fault.error_code == 31
+        with pytest.raises(XArmError, match=r"C31 \(collision caused abnormal current\)"):
+            backend.read_joint_state()  # raised at the next call, though reads report 0
+    assert api._callbacks == {"error_warn": [], "connect": []}
+    assert "emergency_stop" in api.names()  # the stop after a controller error
