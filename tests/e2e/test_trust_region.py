@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 from tests.transport.test_image_error import Scene, _removed
 
+from geoservo.experiment import place_feature
 from geoservo.image_term import ImageServoSettings
 from geoservo.lie import SE3, SO3
-from geoservo.scenario import ControllerSettings
-from geoservo.transport.image_error import estimate_image_error
+from geoservo.scenario import ControllerSettings, load_scenario
+from geoservo.sim.simulator import Simulator
+from geoservo.transport.image_error import ImageTermSettings, estimate_image_error, prepare_target
+from geoservo.transport.measure import EmptyMeasureError
 
 pytestmark = pytest.mark.slow
 
@@ -55,12 +59,48 @@ def test_one_solve_contracts_out_to_the_trust_radius(scene: Scene) -> None:
         assert tr >= 70.0 and rot >= 70.0, (d_t, d_w, tr, rot)
 
 
-def test_the_old_radius_was_outside_it(scene: Scene) -> None:
-    """At 8 cm, 8 deg (the radius before issue 9) some direction is no longer a 70 % contraction."""
-    settings, target = scene.prepared("grid")
-    worst = 100.0
-    for d_t, d_w in DIRECTIONS:
-        delta = SE3.from_rt(SO3.exp(np.radians(8.0) * np.asarray(d_w)).matrix, 0.08 * np.asarray(d_t))
-        err = estimate_image_error(scene.seen_after(delta), scene.intr, target, settings)
-        worst = min(worst, *_removed(delta, err.F))
-    assert worst < 70.0
+class TwinScene:
+    """The twin of the real target frame (``examples/twin_square_hole.toml``) at the target."""
+
+    def __init__(self) -> None:
+        scenario = load_scenario(Path(__file__).resolve().parents[2] / "examples" / "twin_square_hole.toml")
+        q = np.asarray(scenario.target_q)
+        self.sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+        self.T_feature = place_feature(self.sim, scenario, q)
+        self.sim.set_feature_pose(self.T_feature)
+        self.sim.reset(q)
+        self.T_cam = self.sim.camera_pose()
+        self.intr = self.sim.camera.intrinsics
+        self.settings = ImageTermSettings()
+        self.target = prepare_target(self.sim.render_depth(), self.intr, self.settings)
+
+    def worst(self, radius_m: float, radius_rad: float) -> float:
+        """Worst percent removed (translation or rotation) over DIRECTIONS at that radius."""
+        worst = 100.0
+        for d_t, d_w in DIRECTIONS:
+            delta = SE3.from_rt(SO3.exp(radius_rad * np.asarray(d_w)).matrix, radius_m * np.asarray(d_t))
+            self.sim.set_feature_pose(self.T_cam @ delta.inverse() @ self.T_cam.inverse() @ self.T_feature)
+            frame = self.sim.render_depth()
+            self.sim.set_feature_pose(self.T_feature)
+            try:
+                err = estimate_image_error(frame, self.intr, self.target, self.settings)
+            except EmptyMeasureError:
+                return -np.inf
+            worst = min(worst, *_removed(delta, err.F))
+        return worst
+
+
+@pytest.fixture(scope="module")
+def twin(reference_dir: Path) -> Iterator[TwinScene]:
+    t = TwinScene()
+    yield t
+    t.sim.close()
+
+
+def test_the_trust_radius_holds_on_the_twin_and_a_larger_one_does_not(twin: TwinScene) -> None:
+    """On the real scene (the twin) one solve still contracts at the default radius, and no
+    longer at 8 cm, 8 deg (the radius before issue 9; on the paper scene 8 cm still holds with
+    the co-visible re-solves, so the real scene is what sets the radius)."""
+    s = ImageServoSettings()
+    assert twin.worst(s.trust_translation, s.trust_rotation) >= 70.0
+    assert twin.worst(0.08, np.radians(8.0)) < 70.0

@@ -3,13 +3,15 @@
 The twin (``[scene] from_depth``) is the mesh of what the RealSense saw at the target on the
 authors' xArm6 (``../shared/reference/target_square_hole.npz``), with the default hand-eye
 transform. Checked: ``hybrid`` converges from the four paper poses to < 1 mm and < 0.1 deg;
-with the twin displaced after teaching (``feature_offset``, 3 cm and 2 deg here), ``hybrid``
+with the twin displaced after teaching (``examples/twin_square_hole_displaced.toml``,
+about 3 cm and 2 deg), ``hybrid``
 from the paper poses and ``image`` from near the taught pose end within 2 mm and 0.5 deg
 of the displaced target ``D g*``, also with RealSense-like noise and dropout.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,31 +19,29 @@ import pytest
 
 from geoservo.experiment import ExperimentResult, run_experiment
 from geoservo.lie import SE3, SO3
-from geoservo.scenario import Scenario, load_scenario
+from geoservo.scenario import InitialPose, Scenario, load_scenario
 
 from ..conftest import INITIAL_Q, TARGET_Q
 
 pytestmark = pytest.mark.slow
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "twin_square_hole.toml"
-#: the displacement of the twin after teaching (base frame), about 3 cm and 2 deg at the camera
-OFFSET = "{ xyz = [0.02, -0.015, 0.01], rpy = [0.0, 0.02, 0.03] }"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+EXAMPLE = EXAMPLES / "twin_square_hole.toml"
+#: the same twin displaced after teaching (about 3 cm and 2 deg at the camera)
+DISPLACED = EXAMPLES / "twin_square_hole_displaced.toml"
 #: a start near the taught pose (image mode is local)
 NEAR_Q = TARGET_Q + np.array([0.02, -0.01, 0.01, -0.01, 0.01, 0.02])
 
 
-def _scenario(tmp: Path, frame: Path, mode: str, starts: dict[str, np.ndarray], noise: bool) -> Scenario:
-    qs = ", ".join(repr(float(v)) for v in TARGET_Q)
-    text = f'name = "twin_displaced"\n[target]\nq = [{qs}]\n'
-    for name, q in starts.items():
-        text += f'[[initial]]\nname = "{name}"\nq = [{", ".join(repr(float(v)) for v in q)}]\n'
-    text += f'[controller]\nmode = "{mode}"\n[run]\nmax_time = 20.0\nsnapshot_steps = [0]\n'
-    text += f'[scene]\nfrom_depth = "{frame}"\nfeature_offset = {OFFSET}\n'
-    if noise:
-        text += "[camera]\nnoise_sigma_at_1m = 0.002\ndropout = 0.02\n"
-    path = tmp / f"twin_{mode}_{'noisy' if noise else 'clean'}.toml"
-    path.write_text(text)
-    return load_scenario(path)
+def _scenario(mode: str, starts: dict[str, np.ndarray], noise: bool) -> Scenario:
+    s = load_scenario(DISPLACED)
+    return replace(
+        s,
+        initial=tuple(InitialPose(n, tuple(float(v) for v in q)) for n, q in starts.items()),
+        controller=replace(s.controller, mode=mode),
+        run=replace(s.run, snapshot_steps=(0,)),
+        noise=(0.002, 0.02) if noise else (0.0, 0.0),
+    )
 
 
 def _final_errors(result: ExperimentResult, T_true: SE3) -> dict[str, tuple[float, float]]:
@@ -79,9 +79,9 @@ def test_hybrid_converges_on_the_twin_from_the_paper_poses(frame: Path) -> None:
     ids=["hybrid-paper-poses", "image-near", "hybrid-pose2-noisy", "image-near-noisy"],
 )
 def test_displaced_twin_is_followed(
-    frame: Path, tmp_path: Path, mode: str, starts: dict[str, np.ndarray], noise: bool
+    frame: Path, mode: str, starts: dict[str, np.ndarray], noise: bool
 ) -> None:
-    scenario = _scenario(tmp_path, frame, mode, starts, noise)
+    scenario = _scenario(mode, starts, noise)
     result = run_experiment(scenario)
     T_true = scenario.scene.feature_offset @ result.teaching.T_base_flange
     moved = np.linalg.norm((result.teaching.T_base_flange.inverse() @ T_true).translation)
