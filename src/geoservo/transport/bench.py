@@ -128,13 +128,33 @@ def _row(
     }
 
 
-def _grid_rows(repeats: int, peer_repeats: int, quick: bool) -> list[dict[str, Any]]:
+def production_settings(kind: str) -> tuple[tuple[int, int], float, float, float]:
+    """``(resolution, epsilon, tau, tol)`` the image term runs with by default for ``kind``
+    (read from :class:`~geoservo.transport.image_error.ImageTermSettings`, their one home)."""
+    from geoservo.transport.image_error import ImageTermSettings
+    from geoservo.transport.measure import MeasureSettings
+
+    s = ImageTermSettings(measure=MeasureSettings(kind=kind))  # type: ignore[arg-type]
+    return tuple(s.measure.resolution), s.eps, s.tau_value, s.tol  # type: ignore[return-value]
+
+
+def _grid_rows(
+    repeats: int,
+    peer_repeats: int,
+    quick: bool,
+    production: bool = False,
+) -> list[dict[str, Any]]:
+    """Cold and warm grid solves against POT; ``production``: at the image term's default
+    resolution, epsilon, tau and tol (else 60x80 (30x40 quick), eps 1e-2, tol 1e-6)."""
     import ot
 
-    shape = (30, 40) if quick else (60, 80)
+    if production:
+        shape, eps, tau, tol = production_settings("grid")
+    else:
+        shape = (30, 40) if quick else (60, 80)
+        eps, tau, tol = 1e-2, 1.0, 1e-6
     spacing = 1.0 / shape[1]
     hole = shape[0] // 3
-    eps, tau, tol = 1e-2, 1.0, 1e-6
     n_px = shape[0] * shape[1]
     A = plate_depth(shape, (0, 0), hole) / n_px
     B = plate_depth(shape, (2, 3), hole) / n_px
@@ -160,13 +180,16 @@ def _grid_rows(repeats: int, peer_repeats: int, quick: bool) -> list[dict[str, A
     )
     dev = float(np.max(np.abs(res.dense_plan() - P)) / np.max(P))
     pot_err = _pot_marginal_error(P, a, b, log["logu"], log["logv"], eps, tau)
+    tag = "_production" if production else ""
     common = (
         f"{shape[0]}x{shape[1]} plate-with-hole depth histogram, target shifted (2,3) px, "
-        f"spacing 1/{shape[1]}, eps={eps}, tau={tau}, tol=stopThr={tol}; "
+        f"spacing 1/{shape[1]}, eps={eps:g}, tau={tau}, tol=stopThr={tol}"
+        + (" (the image term's defaults)" if production else "")
+        + "; "
     )
     rows.append(
         _row(
-            f"grid_{shape[0]}x{shape[1]}_cold",
+            f"grid_{shape[0]}x{shape[1]}{tag}_cold",
             ours_ms,
             "ot.unbalanced.sinkhorn_unbalanced(method='sinkhorn'), dense cost",
             peer_ms,
@@ -189,7 +212,7 @@ def _grid_rows(repeats: int, peer_repeats: int, quick: bool) -> list[dict[str, A
     dev = float(np.max(np.abs(res.dense_plan() - P)) / np.max(P))
     rows.append(
         _row(
-            f"grid_{shape[0]}x{shape[1]}_warm",
+            f"grid_{shape[0]}x{shape[1]}{tag}_warm",
             ours_ms,
             "ot.unbalanced.sinkhorn_unbalanced(method='sinkhorn', warmstart=previous frame)",
             peer_ms,
@@ -314,6 +337,52 @@ def _cloud_rows(repeats: int, peer_repeats: int, quick: bool) -> list[dict[str, 
     return rows
 
 
+def _cloud_production_rows(repeats: int, peer_repeats: int) -> list[dict[str, Any]]:
+    """Cold cloud solve at the image term's defaults: one point per cell of its working
+    resolution, its epsilon (m^2), tau, tol and iteration cap, against POT's ``'sinkhorn'``
+    (one run: POT needs minutes here)."""
+    import ot
+
+    shape, eps, tau, tol = production_settings("cloud")
+    n = shape[0] * shape[1]
+    depth = plate_depth()
+    x, a = depth_cloud(depth, n, seed=0)
+    y0, b = depth_cloud(depth, n, seed=1)
+    R, t = _rotation(*np.deg2rad([1.0, 2.0, -1.0])), np.array([0.01, -0.005, 0.01])
+    y = y0 @ R.T + t
+    M = squared_distances(x, y)
+
+    def pot() -> Any:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return ot.unbalanced.sinkhorn_unbalanced(
+                a, b, M, eps, tau, method="sinkhorn", numItermax=1000, stopThr=tol, log=True
+            )
+
+    ours_ms, peer_ms, res, (P, log) = _interleaved(
+        lambda: sinkhorn(x, a, y, b, epsilon=eps, tau=tau, tol=tol, max_iter=10_000),
+        pot, min(repeats, 3), 1,
+    )  # fmt: skip
+    ref = sinkhorn(x, a, y, b, epsilon=eps, tau=tau, tol=1e-8, max_iter=20_000).plan
+    with np.errstate(invalid="ignore"):
+        dev = float(np.max(np.abs(P - ref)) / np.max(ref)) if np.all(np.isfinite(P)) else np.nan
+    ours_dev = float(np.max(np.abs(res.plan - ref)) / np.max(ref))
+    return [
+        _row(
+            f"cloud_{n}_production_cold",
+            ours_ms,
+            "ot.unbalanced.sinkhorn_unbalanced(method='sinkhorn')",
+            peer_ms,
+            res.iterations,
+            f"n=m={n} (one point per cell of {shape[0]}x{shape[1]}), eps={eps:g} m^2, tau={tau}, "
+            f"tol=stopThr={tol} (the image term's defaults); POT {len(log['err'])} iterations "
+            "(capped at 1000, the image term's max_iter; one POT run: seconds per iteration at this "
+            "epsilon); plan max rel. deviation from a tol=1e-8 solution: POT "
+            f"{'non-finite' if not np.isfinite(dev) else f'{dev:.1e}'}, ours {ours_dev:.1e}",
+        )
+    ]
+
+
 def run_transport_benchmarks(repeats: int = 5, quick: bool = False) -> list[dict[str, Any]]:
     """Time :func:`sinkhorn_grid` and :func:`sinkhorn` against POT; one dict per case.
 
@@ -330,4 +399,9 @@ def run_transport_benchmarks(repeats: int = 5, quick: bool = False) -> list[dict
     if quick:
         repeats = 1
     peer_repeats = min(repeats, 3)
-    return _grid_rows(repeats, peer_repeats, quick) + _cloud_rows(repeats, peer_repeats, quick)
+    return (
+        _grid_rows(repeats, peer_repeats, quick)
+        + _grid_rows(repeats, peer_repeats, quick, production=True)
+        + _cloud_rows(repeats, peer_repeats, quick)
+        + _cloud_production_rows(repeats, peer_repeats)
+    )
