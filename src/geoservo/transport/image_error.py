@@ -56,10 +56,10 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from geoservo.camera_model import CameraIntrinsics, back_project_pixels, project
+from geoservo.camera_model import CameraIntrinsics, back_project_pixels
 from geoservo.lie import SE3
-from geoservo.transport.cloud import sinkhorn
-from geoservo.transport.grid import sinkhorn_grid
+from geoservo.transport.cells import band_fraction, bilinear, inside_fraction, project_cells
+from geoservo.transport.geometry import GEOMETRIES, Correspondences
 from geoservo.transport.measure import (
     DepthMeasure,
     EmptyMeasureError,
@@ -74,11 +74,6 @@ FloatArray = NDArray[np.float64]
 
 log = logging.getLogger(__name__)
 
-#: entropic regularisation per measure kind: cloud in m^2; grid in (1/cols)^2 cost units,
-#: where the default scales with the resolution (``GRID_EPSILON_CELLS2 / cols^2``: the same
-#: blur of ~1.8 cells at any resolution; 2e-3 at 40 columns, 5e-4 at 80)
-DEFAULT_EPSILON = {"grid": 2e-3, "cloud": 4e-4}
-GRID_EPSILON_CELLS2 = 3.2
 #: marginal relaxation per measure kind (masses are normalised: the target has mass 1)
 DEFAULT_TAU = {"grid": 1.0, "cloud": 1.0}
 
@@ -89,7 +84,8 @@ class ImageTermSettings:
 
     Attributes:
         measure: how depth images become measures (kind, resolution, mass, ROI).
-        epsilon: entropic regularisation; None = :data:`DEFAULT_EPSILON` of the kind
+        epsilon: entropic regularisation; None = the kind's default
+            (:meth:`geoservo.transport.geometry.MeasureGeometry.default_epsilon`)
             (grid: cost units ``(cell / cols)^2``; cloud: m^2).
         tau: KL marginal relaxation; None = :data:`DEFAULT_TAU` of the kind.
         tol: solver tolerance on the marginal error (log-ratio).
@@ -145,9 +141,7 @@ class ImageTermSettings:
         """The epsilon in use."""
         if self.epsilon is not None:
             return float(self.epsilon)
-        if self.kind == "grid":
-            return GRID_EPSILON_CELLS2 / float(self.measure.resolution[1]) ** 2
-        return float(DEFAULT_EPSILON[self.kind])
+        return GEOMETRIES[self.kind].default_epsilon(self.measure.resolution)
 
     @property
     def tau_value(self) -> float:
@@ -195,6 +189,14 @@ class TargetMeasure:
     @property
     def resolution(self) -> tuple[int, int]:
         return (int(self.measure.mass.shape[0]), int(self.measure.mass.shape[1]))
+
+    def depth_at(self, rows: FloatArray, cols: FloatArray) -> FloatArray:
+        """Target depth (m) at fractional cells: bilinear over the valid cells, nearest otherwise."""
+        num = bilinear(self.depth_valid_sum, rows, cols)
+        den = bilinear(self.valid_weight, rows, cols)
+        near = bilinear(self.depth_filled, rows, cols)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(den > 1e-6, num / np.maximum(den, 1e-300), near)
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,28 +283,7 @@ def prepare_target(
     g_rows, g_cols = np.gradient(smooth)
     filled = _nearest_fill(meas.depth, valid)
     d_rows, d_cols = np.gradient(filled)
-    if s.kind == "grid":
-        rows, cols = meas.mass.shape
-        res = sinkhorn_grid(
-            meas.mass * k, meas.mass * k, epsilon=s.eps, tau=s.tau_value, spacing=1.0 / cols,
-            tol=s.tol, max_iter=s.max_iter,
-        )  # fmt: skip
-        T_row, T_col, _ = res.barycentric_map()
-        warm = (np.asarray(res.f), np.asarray(res.g))
-        blur = np.stack([
-            np.where(valid, T_row - np.arange(rows)[:, None], 0.0),
-            np.where(valid, T_col - np.arange(cols)[None, :], 0.0),
-        ])  # fmt: skip
-    else:
-        cres = sinkhorn(
-            meas.points, meas.weights * k, meas.points, meas.weights * k, epsilon=s.eps,
-            tau=s.tau_value, tol=s.tol, max_iter=s.max_iter,
-        )  # fmt: skip
-        T, _ = cres.barycentric_map()
-        blur = T - meas.points
-        f_img = np.zeros(meas.mass.shape)
-        f_img[meas.cells[:, 0], meas.cells[:, 1]] = cres.f
-        warm = (f_img, np.asarray(cres.g))
+    blur, warm = GEOMETRIES[s.kind].self_blur(meas, k, s)
     target = TargetMeasure(
         intrinsics=intrinsics,
         band=band,
@@ -321,75 +302,6 @@ def prepare_target(
     if not np.all(np.isfinite(bias.matrix)):
         bias = SE3.identity()
     return dataclasses.replace(target, bias_inverse=bias.inverse())
-
-
-def _bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:
-    H, W = img.shape
-    r = np.clip(r, 0.0, H - 1.0)
-    c = np.clip(c, 0.0, W - 1.0)
-    r0 = np.minimum(np.floor(r).astype(np.intp), H - 2 if H > 1 else 0)
-    c0 = np.minimum(np.floor(c).astype(np.intp), W - 2 if W > 1 else 0)
-    fr = r - r0
-    fc = c - c0
-    r1 = np.minimum(r0 + 1, H - 1)
-    c1 = np.minimum(c0 + 1, W - 1)
-    return np.asarray(
-        (1 - fr) * (1 - fc) * img[r0, c0]
-        + (1 - fr) * fc * img[r0, c1]
-        + fr * (1 - fc) * img[r1, c0]
-        + fr * fc * img[r1, c1],
-        dtype=np.float64,
-    )
-
-
-def _splat(r: FloatArray, c: FloatArray, w: FloatArray, shape: tuple[int, int]) -> FloatArray:
-    """Masses ``w`` at fractional cells ``(r, c)`` spread bilinearly onto an ``shape`` grid."""
-    H, W = shape
-    out = np.zeros(H * W)
-    r = np.clip(r, 0.0, H - 1.0)
-    c = np.clip(c, 0.0, W - 1.0)
-    r0 = np.minimum(np.floor(r).astype(np.intp), H - 2)
-    c0 = np.minimum(np.floor(c).astype(np.intp), W - 2)
-    fr = r - r0
-    fc = c - c0
-    for dr, dc, wt in (
-        (0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc),
-    ):  # fmt: skip
-        out += np.bincount((r0 + dr) * W + c0 + dc, weights=w * wt, minlength=H * W)
-    return out.reshape(H, W)
-
-
-def target_depth_at(target: TargetMeasure, rows: FloatArray, cols: FloatArray) -> FloatArray:
-    """Target depth at fractional cells: bilinear over the valid cells, nearest otherwise."""
-    num = _bilinear(target.depth_valid_sum, rows, cols)
-    den = _bilinear(target.valid_weight, rows, cols)
-    near = _bilinear(target.depth_filled, rows, cols)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den > 1e-6, num / np.maximum(den, 1e-300), near)
-
-
-def _project_cells(intr: CameraIntrinsics, P: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Fractional (row, col) of camera-frame points (NaN behind the camera)."""
-    uv = project(P, intr)
-    bad = ~(P[:, 2] > 1e-9)
-    uv[bad] = np.nan
-    return uv[:, 1], uv[:, 0]
-
-
-def _inside(r: FloatArray, c: FloatArray, shape: tuple[int, int], margin: float) -> FloatArray:
-    """Fraction of a unit cell at ``(r, c)`` inside the grid shrunk by ``margin`` cells."""
-    H, W = shape
-    with np.errstate(invalid="ignore"):
-        f = np.clip(r + 1.0 - margin, 0, 1) * np.clip(H - margin - r, 0, 1)
-        f = f * np.clip(c + 1.0 - margin, 0, 1) * np.clip(W - margin - c, 0, 1)
-    return np.nan_to_num(f, nan=0.0)
-
-
-def _in_band(z: FloatArray, band: tuple[float, float], soft: float) -> FloatArray:
-    lo, hi = band
-    with np.errstate(invalid="ignore"):
-        f = np.clip((z - lo) / soft + 0.5, 0, 1) * np.clip((hi - z) / soft + 0.5, 0, 1)
-    return np.nan_to_num(f, nan=0.0)
 
 
 def _left_jacobian(P: FloatArray) -> FloatArray:
@@ -448,11 +360,11 @@ def joint_fit(
         en = np.einsum("ni,ni->n", normals, Y - P) * sq_n
         Q = F.apply(Xd)
         z = Q[:, 2]
-        rr, cc = _project_cells(intr, Q)
+        rr, cc = project_cells(intr, Q)
         ok = np.isfinite(rr) & np.isfinite(cc)
-        z_t = np.where(ok, target_depth_at(target, np.nan_to_num(rr), np.nan_to_num(cc)), z)
-        g_r = _bilinear(target.depth_rows, np.nan_to_num(rr), np.nan_to_num(cc))
-        g_c = _bilinear(target.depth_cols, np.nan_to_num(rr), np.nan_to_num(cc))
+        z_t = np.where(ok, target.depth_at(np.nan_to_num(rr), np.nan_to_num(cc)), z)
+        g_r = bilinear(target.depth_rows, np.nan_to_num(rr), np.nan_to_num(cc))
+        g_c = bilinear(target.depth_cols, np.nan_to_num(rr), np.nan_to_num(cc))
         zs = np.where(ok, z, 1.0)
         # d(z*(pi(Q)) - Q_z)/dQ = grad z* . d pi / dQ - e_z
         row = np.stack(
@@ -480,106 +392,6 @@ def joint_fit(
     return F if np.all(np.isfinite(F.matrix)) else SE3.identity()
 
 
-@dataclass(frozen=True, eq=False)
-class _Step:
-    """One co-visible re-solve: the map's pairs, the solver's report and its potentials."""
-
-    Y: FloatArray  # (n, 3) target-frame images of the carried current points (NaN: none)
-    image_cells: FloatArray  # (n, 2) their fractional target cells
-    cost: float
-    iterations: int
-    marginal_error: float
-    converged: bool
-    potentials: tuple[FloatArray, FloatArray]
-    source_mass: float
-    target_mass: float
-
-
-def _grid_step(
-    Xp: FloatArray, rr: FloatArray, cc: FloatArray, a: FloatArray, b: FloatArray,
-    target: TargetMeasure, s: ImageTermSettings, init: tuple[FloatArray, FloatArray] | None,
-) -> _Step:  # fmt: skip
-    """Grid kind: carried current masses splatted onto the target grid, separable solver."""
-    shape = target.resolution
-    tgt = target.measure
-    A = _splat(np.nan_to_num(rr), np.nan_to_num(cc), a, shape)
-    B = np.zeros(shape)
-    B[tgt.cells[:, 0], tgt.cells[:, 1]] = b
-    res = sinkhorn_grid(
-        A, B, epsilon=s.eps, tau=s.tau_value, spacing=1.0 / shape[1], tol=s.tol,
-        max_iter=s.max_iter, init=init,
-    )  # fmt: skip
-    T_row, T_col, P1 = res.barycentric_map()
-    has = P1 > 0
-    wts = np.where(has, P1, 0.0)
-    d_r = np.where(has, T_row - np.arange(shape[0])[:, None], 0.0) * wts
-    d_c = np.where(has, T_col - np.arange(shape[1])[None, :], 0.0) * wts
-    r0, c0 = np.nan_to_num(rr), np.nan_to_num(cc)
-    den = _bilinear(wts, r0, c0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tr = r0 + _bilinear(d_r, r0, c0) / den
-        tc = c0 + _bilinear(d_c, r0, c0) / den
-    tr = np.where((den > 0) & (a > 0), tr, np.nan)
-    tc = np.where((den > 0) & (a > 0), tc, np.nan)
-    ok = np.isfinite(tr)
-    tr[ok] -= _bilinear(target.blur[0], tr[ok], tc[ok])
-    tc[ok] -= _bilinear(target.blur[1], tr[ok], tc[ok])
-    z = np.full(len(tr), np.nan)
-    z[ok] = target_depth_at(target, tr[ok], tc[ok])
-    Y = back_project_pixels(tr, tc, z, tgt.intrinsics)
-    return _Step(
-        Y=Y, image_cells=np.stack([tr, tc], axis=1), cost=res.cost, iterations=res.iterations,
-        marginal_error=res.marginal_error, converged=res.converged,
-        potentials=(np.asarray(res.f), np.asarray(res.g)), source_mass=float(A.sum()),
-        target_mass=float(B.sum()),
-    )  # fmt: skip
-
-
-def _cloud_step(
-    Xp: FloatArray, rr: FloatArray, cc: FloatArray, a: FloatArray, b: FloatArray,
-    target: TargetMeasure, s: ImageTermSettings, init: tuple[FloatArray, FloatArray] | None,
-    cur_cells: NDArray[np.intp],
-) -> _Step:  # fmt: skip
-    """Cloud kind: carried current 3-D points against the target points, dense solver."""
-    tgt = target.measure
-    keep_a = a > 0
-    keep_b = b > 0
-    init_c = None
-    if init is not None:
-        f_img, g0 = init
-        f_img = np.asarray(f_img, dtype=np.float64)
-        if f_img.shape != target.resolution:
-            raise ValueError(
-                f"init[0] must be the (H, W) = {target.resolution} cell image of a cloud "
-                f"ImageError.potentials, got shape {f_img.shape}"
-            )
-        g0 = np.asarray(g0, dtype=np.float64)
-        if g0.shape == (len(b),):
-            init_c = (f_img[cur_cells[keep_a, 0], cur_cells[keep_a, 1]], g0[keep_b])
-    cres = sinkhorn(
-        Xp[keep_a], a[keep_a], tgt.points[keep_b], b[keep_b], epsilon=s.eps, tau=s.tau_value,
-        tol=s.tol, max_iter=s.max_iter, init=init_c,
-    )  # fmt: skip
-    T, m = cres.barycentric_map()
-    with np.errstate(invalid="ignore", divide="ignore"):
-        blur = (cres.plan @ target.blur[keep_b]) / m[:, None]
-    blur = np.where(np.isfinite(blur), blur, 0.0)
-    Y = np.full((len(a), 3), np.nan)
-    Y[keep_a] = T - blur
-    tr, tc = _project_cells(tgt.intrinsics, np.nan_to_num(Y, nan=-1.0))
-    tr[~keep_a] = np.nan
-    tc[~keep_a] = np.nan
-    f_img = np.full(target.resolution, float(np.median(cres.f)) if len(cres.f) else 0.0)
-    f_img[cur_cells[keep_a, 0], cur_cells[keep_a, 1]] = cres.f
-    g_full = np.zeros(len(b))
-    g_full[keep_b] = cres.g
-    return _Step(
-        Y=Y, image_cells=np.stack([tr, tc], axis=1), cost=cres.cost, iterations=cres.iterations,
-        marginal_error=cres.marginal_error, converged=cres.converged, potentials=(f_img, g_full),
-        source_mass=float(a.sum()), target_mass=float(b.sum()),
-    )  # fmt: skip
-
-
 def _refine(
     cur: DepthMeasure,
     target: TargetMeasure,
@@ -601,26 +413,24 @@ def _refine(
     valid_frac = cur.mass[cells[:, 0], cells[:, 1]]
     if s.measure.mass == "depth":
         valid_frac = valid_frac / np.maximum(cur.depth[cells[:, 0], cells[:, 1]], 1e-12)
-    own_c = _inside(cells[:, 0].astype(float), cells[:, 1].astype(float), shape, m)
-    own_t = _inside(tgt.cells[:, 0].astype(float), tgt.cells[:, 1].astype(float), shape, m)
-    Xt = tgt.points if s.kind == "cloud" else back_project_pixels(
-        tgt.cells[:, 0].astype(float), tgt.cells[:, 1].astype(float),
-        tgt.depth[tgt.cells[:, 0], tgt.cells[:, 1]], ci,
-    )  # fmt: skip
+    own_c = inside_fraction(cells[:, 0].astype(float), cells[:, 1].astype(float), shape, m)
+    own_t = inside_fraction(tgt.cells[:, 0].astype(float), tgt.cells[:, 1].astype(float), shape, m)
+    Xt = tgt.points
     edge = np.hypot(target.edge_rows, target.edge_cols)
     edge_max = float(edge.max())
     iterations = 0
     converged = True
-    step: _Step | None = None
+    step: Correspondences | None = None
+    geometry = GEOMETRIES[s.kind]
     wc = np.zeros(len(X))
     done = 0
     for _ in range(n):
         Xp = F.apply(X)
-        rr, cc = _project_cells(ci, Xp)
-        wc = own_c * _inside(rr, cc, shape, m) * _in_band(Xp[:, 2], target.band, s.band_softness)
+        rr, cc = project_cells(ci, Xp)
+        wc = own_c * inside_fraction(rr, cc, shape, m) * band_fraction(Xp[:, 2], target.band, s.band_softness)
         Z = F.inverse().apply(Xt)
-        zr, zc = _project_cells(ci, Z)
-        wt = own_t * _inside(zr, zc, shape, m) * _in_band(Z[:, 2], target.band, s.band_softness)
+        zr, zc = project_cells(ci, Z)
+        wt = own_t * inside_fraction(zr, zc, shape, m) * band_fraction(Z[:, 2], target.band, s.band_softness)
         mass_c = valid_frac * (Xp[:, 2] if s.measure.mass == "depth" else 1.0)
         a = np.nan_to_num(mass_c * wc * k)
         b = tgt.weights * wt * k
@@ -634,10 +444,7 @@ def _refine(
             converged = False
             break
         a = a * (b.sum() / a.sum())
-        if s.kind == "grid":
-            step = _grid_step(Xp, rr, cc, a, b, target, s, init)
-        else:
-            step = _cloud_step(Xp, rr, cc, a, b, target, s, init, cells)
+        step = geometry.solve(Xp, rr, cc, a, b, target, s, init, cells)
         init = step.potentials
         done += 1
         iterations += step.iterations
@@ -650,11 +457,11 @@ def _refine(
         dF = weighted_procrustes(Xp[ok], Y[ok], w_fit)
         if s.fit == "edges" and edge_max > 0:
             tr, tc = step.image_cells[ok, 0], step.image_cells[ok, 1]
-            gr = _bilinear(target.edge_rows, tr, tc)
-            gc = _bilinear(target.edge_cols, tr, tc)
+            gr = bilinear(target.edge_rows, tr, tc)
+            gc = bilinear(target.edge_cols, tr, tc)
             g = np.hypot(gr, gc)
             normals = np.stack([gc, gr, np.zeros_like(g)], axis=1) / np.maximum(g, 1e-300)[:, None]
-            seen = _bilinear(target.valid_weight, np.nan_to_num(rr), np.nan_to_num(cc))
+            seen = bilinear(target.valid_weight, np.nan_to_num(rr), np.nan_to_num(cc))
             ok_d = (wc > 1e-3) & (seen > 0.999)
             dF = joint_fit(Xp[ok], Y[ok], w_fit, normals, g / edge_max, Xp[ok_d],
                            (wc * valid_frac)[ok_d], target, s.depth_weight)  # fmt: skip
@@ -729,11 +536,10 @@ def estimate_image_error(
         err = _refine(cur, target, s, start, n, init)
     except FloatingPointError as exc:
         log.warning("image term: the OT solver failed (%s); F = identity", exc)
-        shape = target.resolution
         return ImageError(
             F=SE3.identity(), cost=float("nan"), iterations=s.max_iter, marginal_error=float("inf"),
             converged=False,
-            potentials=(np.zeros(shape), np.zeros(shape if s.kind == "grid" else len(target.measure.weights))),  # noqa: E501
+            potentials=GEOMETRIES[s.kind].empty_potentials(target),
             source_mass=float(cur.mass.sum() * target.mass_scale), target_mass=1.0,
             solve_ms=1e3 * (time.perf_counter() - t0), kind=s.kind,
             source_cells=cur.cells.astype(np.float64), image_cells=np.full((len(cur.cells), 2), np.nan),
