@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.conftest import INITIAL_Q, TARGET_Q
 
 from geoservo.experiment import ExperimentResult, run_experiment
 from geoservo.lie import SE3, SO3
 from geoservo.scenario import InitialPose, Scenario, load_scenario
-
-from ..conftest import INITIAL_Q, TARGET_Q
 
 pytestmark = pytest.mark.slow
 
