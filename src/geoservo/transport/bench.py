@@ -340,7 +340,7 @@ def _cloud_rows(repeats: int, peer_repeats: int, quick: bool) -> list[dict[str, 
 def _cloud_production_rows(repeats: int, peer_repeats: int) -> list[dict[str, Any]]:
     """Cold cloud solve at the image term's defaults: one point per cell of its working
     resolution, its epsilon (m^2), tau, tol and iteration cap, against POT's ``'sinkhorn'``
-    (one run: POT needs minutes here)."""
+    (one POT run, capped at the image term's iteration cap)."""
     import ot
 
     shape, eps, tau, tol = production_settings("cloud")
@@ -376,8 +376,8 @@ def _cloud_production_rows(repeats: int, peer_repeats: int) -> list[dict[str, An
             res.iterations,
             f"n=m={n} (one point per cell of {shape[0]}x{shape[1]}), eps={eps:g} m^2, tau={tau}, "
             f"tol=stopThr={tol} (the image term's defaults); POT {len(log['err'])} iterations "
-            "(capped at 1000, the image term's max_iter; one POT run: seconds per iteration at this "
-            "epsilon); plan max rel. deviation from a tol=1e-8 solution: POT "
+            "(capped at 1000, the image term's max_iter; one POT run); "
+            "plan max rel. deviation from a tol=1e-8 solution: POT "
             f"{'non-finite' if not np.isfinite(dev) else f'{dev:.1e}'}, ours {ours_dev:.1e}",
         )
     ]
