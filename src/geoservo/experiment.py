@@ -159,7 +159,7 @@ def sensor_noise(scenario: Scenario) -> Callable[[FloatArray], FloatArray] | Non
     sigma, dropout = scenario.noise
     if sigma == 0 and dropout == 0:
         return None
-    from geoservo.transport.measure import add_sensor_noise
+    from geoservo.sim.noise import add_sensor_noise
 
     rng = np.random.default_rng(scenario.seed)
 

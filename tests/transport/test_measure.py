@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from geoservo.camera_model import CameraIntrinsics
+from geoservo.sim.noise import add_sensor_noise
 from geoservo.transport.measure import (
     EmptyMeasureError,
     MeasureSettings,
-    add_sensor_noise,
     auto_roi_band,
     depth_in_metres,
     depth_measure,
