@@ -182,9 +182,11 @@ class ImageTerm:
             target_cam = self.taught @ self.T_flange_cam
         prior = None if target_cam is None else target_cam.inverse() @ T_base_cam
         try:
+            # "init" keeps its one accepted estimate: make it a full (cold-count) estimate
+            full = self.settings.image.refinements if self.settings.ot_update == "init" else None
             err = estimate_image_error(
                 depth_m, intrinsics, self.target, self.settings.image, init=self._potentials,
-                prior=prior,
+                prior=prior, refinements=full,
             )  # fmt: skip
         except EmptyMeasureError as exc:
             # the feature is not (yet) in the region of interest: no estimate this frame

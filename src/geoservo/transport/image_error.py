@@ -495,6 +495,7 @@ def estimate_image_error(
     settings: ImageTermSettings | None = None,
     init: tuple[FloatArray, FloatArray] | None = None,
     prior: SE3 | None = None,
+    refinements: int | None = None,
 ) -> ImageError:
     """The rigid camera motion ``F`` that the OT plan between current and target realises.
 
@@ -507,6 +508,8 @@ def estimate_image_error(
         prior: an estimate of ``F`` to start from (the closed loop: the held estimate
             carried to this frame); then ``prior_refinements`` re-solves are made instead of
             ``refinements``.
+        refinements: the number of re-solves, overriding both settings (e.g. a full count
+            from a prior, for an estimate that is kept: ``ot_update = "init"``).
 
     Returns:
         An :class:`ImageError`. A solver that stops at ``max_iter`` gives
@@ -532,6 +535,10 @@ def estimate_image_error(
     cur = depth_measure(depth_m, intrinsics, s.measure, target.band)
     start = prior if prior is not None and np.all(np.isfinite(prior.matrix)) else SE3.identity()
     n = s.prior_refinements if prior is not None else s.refinements
+    if refinements is not None:
+        if not (isinstance(refinements, int) and refinements >= 1):
+            raise ValueError(f"refinements must be an integer >= 1, got {refinements!r}")
+        n = refinements
     try:
         err = _refine(cur, target, s, start, n, init)
     except FloatingPointError as exc:
