@@ -275,3 +275,22 @@ def test_settings_are_frozen_and_checked() -> None:
     with pytest.raises(ValueError, match="fit must be"):
         ImageTermSettings(fit="lines")  # type: ignore[arg-type]
     assert s.kind == "grid" and s.eps > 0 and s.tau_value > 0
+
+
+def test_prior_refinements_and_override(scene: Scene) -> None:
+    """A prior makes ``prior_refinements`` re-solves; ``refinements=`` overrides both counts."""
+    settings, target = scene.prepared("grid")
+    name = "x+2cm, ry-3deg"
+    delta = MOTIONS[name]
+    cold = estimate_image_error(scene.frame(name), scene.intr, target, settings)
+    assert cold.refinements == settings.refinements
+    warm = estimate_image_error(scene.frame(name), scene.intr, target, settings, prior=cold.F)
+    assert warm.refinements == settings.prior_refinements
+    # from the cold estimate, one more re-solve keeps (or improves) the contraction
+    assert min(_removed(delta, warm.F)) >= min(_removed(delta, cold.F)) - 5.0
+    full = estimate_image_error(
+        scene.frame(name), scene.intr, target, settings, prior=SE3.identity(), refinements=3
+    )
+    assert full.refinements == 3
+    with pytest.raises(ValueError, match="refinements"):
+        estimate_image_error(scene.frame(name), scene.intr, target, settings, refinements=0)
