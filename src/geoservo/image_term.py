@@ -176,11 +176,17 @@ class ImageTerm:
             return ImageFrameInfo(accepted=self.estimate is not None)
         t0 = time.perf_counter()
         T_base_cam = T_base_flange @ self.T_flange_cam
-        prior = None if self._target_cam is None else self._target_cam.inverse() @ T_base_cam
+        # the prior of the estimate: the last accepted estimate, else (hybrid) the taught pose
+        target_cam = self._target_cam
+        if target_cam is None and self.taught is not None:
+            target_cam = self.taught @ self.T_flange_cam
+        prior = None if target_cam is None else target_cam.inverse() @ T_base_cam
         try:
+            # "init" keeps its one accepted estimate: make it a full (cold-count) estimate
+            full = self.settings.image.refinements if self.settings.ot_update == "init" else None
             err = estimate_image_error(
                 depth_m, intrinsics, self.target, self.settings.image, init=self._potentials,
-                prior=prior,
+                prior=prior, refinements=full,
             )  # fmt: skip
         except EmptyMeasureError as exc:
             # the feature is not (yet) in the region of interest: no estimate this frame
