@@ -59,7 +59,7 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
     poe = ProductOfExponentials.from_urdf(default_urdf_path())
 
     def controller_step() -> None:
-        terms = compute_terms(model, data, q, qd)
+        terms = compute_terms(model, data, q, qd, coriolis=law.uses_integral)
         law.step(terms, target, state)
 
     def poe_kinematics() -> None:
@@ -86,7 +86,7 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
 
     def sim_period() -> None:
         js = sim.joint_state()
-        terms = compute_terms(model, data, js.q, js.qd)
+        terms = compute_terms(model, data, js.q, js.qd, coriolis=law.uses_integral)
         cmd, _ = law.step(terms, target, state)
         sim.set_torque(cmd.tau)
         sim.advance(sim.model.opt.timestep)
@@ -177,7 +177,7 @@ def _image_term_rows(
         i = counter[0] % (2 * n_frames - 2)
         frame = frames[i if i < n_frames else 2 * n_frames - 2 - i]  # back and forth
         counter[0] += 1
-        terms = compute_terms(model, data, q, np.zeros(6))
+        terms = compute_terms(model, data, q, np.zeros(6), coriolis=law.uses_integral)
         term.on_frame(frame, intr, terms.T_base_flange)
         law.step(terms, target, LawState(), term.wrench(terms, law.gains))
 

@@ -78,6 +78,7 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
         effort_limits=model.effort_limits,
         limits=c.limits,
         pose_term=c.mode != "image",
+        integral=c.integral,
     )
 
 

@@ -10,13 +10,16 @@ Minimal file::
 
 Sections and keys (defaults in :class:`Scenario` and the settings classes):
 ``name``, ``seed``; ``[target] q``; ``[[initial]] name, q``;
-``[controller] mode, drive, Kp, KR, Kd, servo_rate_hz, camera_rate_hz`` and
+``[controller] mode, drive, Kp, KR, Kd, Ki, servo_rate_hz, camera_rate_hz`` and
 ``[controller.limits] joint_speed, linear_speed, angular_speed``;
+``[controller.integral] radius, radius_rotation_deg, limit_force, limit_moment, speed,
+angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
 ``[scene] plate_size, hole_size, plate_thickness, plate_distance,
 backing_distance, backing_size, feature_pose, feature_offset``;
 ``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
-``[plant] timestep, integrator, armature, joint_damping, joint_limits``;
+``[plant] timestep, integrator, armature, joint_damping, frictionloss, joint_limits,
+payload = { mass, com }``;
 ``[model] armature, mass_scale`` (the controller's model; perturb it here).
 A transform is ``{ xyz = [x, y, z], rpy = [roll, pitch, yaw] }`` (m, rad),
 ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
@@ -35,6 +38,7 @@ import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
+from geoservo.control.integral import IntegralSettings
 from geoservo.control.servo_law import SpeedLimits
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmParameters
@@ -72,6 +76,7 @@ class ControllerSettings:
     horizon: float = 0.5
     trust_translation: float = 0.08
     trust_rotation_deg: float = 8.0
+    integral: IntegralSettings = field(default_factory=IntegralSettings)
 
     @property
     def servo_rate(self) -> float:
@@ -205,6 +210,8 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             "Kp",
             "KR",
             "Kd",
+            "Ki",
+            "integral",
             "servo_rate_hz",
             "camera_rate_hz",
             "limits",
@@ -242,6 +249,7 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             for k in ("joint_speed", "linear_speed", "angular_speed")
         }
     )
+    integral = _integral(t, gains)
     servo = t.get("servo_rate_hz")
     return ControllerSettings(
         mode=mode,
@@ -254,7 +262,33 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
         horizon=_number(t.get("horizon", 0.5), w + "horizon"),
         trust_translation=_number(t.get("trust_translation", 0.08), w + "trust_translation"),
         trust_rotation_deg=_number(t.get("trust_rotation_deg", 8.0), w + "trust_rotation_deg"),
+        integral=integral,
     )
+
+
+def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:
+    """``[controller] Ki`` and ``[controller.integral]``: the integral action (torque drive)."""
+    from geoservo.control.integral import integral_shift
+
+    d = IntegralSettings()
+    it = _table(t, "integral", "controller.")
+    keys = ("radius", "radius_rotation_deg", "limit_force", "limit_moment", "speed", "angular_speed")
+    _check_keys(it, set(keys), "controller.integral")
+    kwargs: dict[str, Any] = {k: _number(it[k], f"controller.integral.{k}") for k in keys if k in it}
+    if "Ki" in t:
+        v = t["Ki"]
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            kwargs["Ki"] = np.full(6, float(v))
+        else:
+            kwargs["Ki"] = np.asarray(_floats(v, "controller.Ki", 6))
+    else:
+        kwargs["Ki"] = d.Ki
+    try:
+        settings = IntegralSettings(**kwargs)
+        integral_shift(settings, gains)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    return settings
 
 
 def _run(t: Mapping[str, Any]) -> RunSettings:
@@ -325,15 +359,28 @@ def _camera(t: Mapping[str, Any]) -> CameraMount:
 
 
 def _plant(t: Mapping[str, Any]) -> PlantSettings:
-    _check_keys(t, {"timestep", "integrator", "armature", "joint_damping", "joint_limits"}, "plant")
+    _check_keys(
+        t,
+        {"timestep", "integrator", "armature", "joint_damping", "frictionloss", "joint_limits", "payload"},
+        "plant",
+    )
     kwargs: dict[str, Any] = {}
     if "timestep" in t:
         kwargs["timestep"] = _number(t["timestep"], "plant.timestep")
     if "integrator" in t:
         kwargs["integrator"] = str(t["integrator"])
-    for k in ("armature", "joint_damping"):
+    for k in ("armature", "joint_damping", "frictionloss"):
         if k in t:
             kwargs[k] = _floats(t[k], f"plant.{k}", 6)
+    if "payload" in t:
+        pl = t["payload"]
+        if not isinstance(pl, Mapping):
+            raise ScenarioError("plant.payload: expected { mass = kg, com = [x, y, z] } (flange frame, m)")
+        _check_keys(pl, {"mass", "com"}, "plant.payload")
+        if "mass" not in pl:
+            raise ScenarioError("plant.payload.mass: missing; give the load's mass (kg)")
+        kwargs["payload_mass"] = _number(pl["mass"], "plant.payload.mass", positive=False)
+        kwargs["payload_com"] = _floats(pl.get("com", [0.0, 0.0, 0.0]), "plant.payload.com", 3)
     if "joint_limits" in t:
         if not isinstance(t["joint_limits"], bool):
             raise ScenarioError("plant.joint_limits: expected true or false")

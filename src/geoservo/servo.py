@@ -126,6 +126,13 @@ def _send(arm: Arm, cmd: Command) -> None:
         arm.send_body_velocity(cmd.twist)
 
 
+def _target_in_use(image_term: ImageTerm | None) -> SE3 | None:
+    """The equilibrium ``u_DC`` moves the law to (hybrid: the image estimate), or None."""
+    if image_term is None or image_term.taught is None:
+        return None
+    return image_term.estimate
+
+
 def run_servo(
     name: str,
     arm: Arm,
@@ -168,14 +175,14 @@ def run_servo(
             if on_camera:
                 last_frame = camera.read_depth()
             js = arm.read_joint_state()
-            terms = compute_terms(model, data, js.q, js.qd)
+            terms = compute_terms(model, data, js.q, js.qd, coriolis=law.uses_integral)
             info = None
             u_dc = None
             if image_term is not None:
                 if on_camera and last_frame is not None:
                     info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
                 u_dc = image_term.wrench(terms, law.gains)
-            cmd, law_state = law.step(terms, target, law_state, u_dc)
+            cmd, law_state = law.step(terms, target, law_state, u_dc, _target_in_use(image_term))
             if on_camera:
                 loop_ms = 1e3 * (time.perf_counter() - wall0)
                 dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
@@ -189,6 +196,8 @@ def run_servo(
                     u_DI=cmd.u_DI,
                     H=hamiltonian(terms, potential_energy(model, data, js.q)),
                     H_d=cmd.H_d,
+                    H_ext=cmd.H_ext,
+                    u_I=cmd.u_I,
                     geodesic=dist.geodesic,
                     delta_p=dist.delta_p,
                     delta_R=dist.delta_R,

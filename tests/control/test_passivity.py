@@ -89,7 +89,7 @@ def test_singular_configuration_gives_finite_bounded_command_and_warning(
 ) -> None:
     data = arm.create_data()
     q = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # wrist singular: joints 4 and 6 aligned
-    terms = compute_terms(arm, data, q, np.full(6, 0.5))
+    terms = compute_terms(arm, data, q, np.full(6, 0.5), coriolis=True)
     assert terms.sigma_min < 0.02
     target = forward_kinematics(arm, data, TARGET_Q)
     for drive in ("torque", "velocity"):

@@ -15,6 +15,12 @@ Drives:
   every joint speed ``|J_b^-1 xi|`` and the linear and angular speeds stay
   within the limits (the reference state is clipped too, anti-windup).
 
+Integral action (torque drive, modes pose and hybrid, ``ServoLaw.integral``):
+``u_I`` of :mod:`geoservo.control.integral` is added to the wrench, its
+state ``z`` (the integral of ``e(g, g_t)`` against the target in use) is
+carried in :class:`LawState`; the velocity drive leaves gravity and friction
+to the arm's own servo and does not use it.
+
 Every command is checked finite; a non-finite one is replaced by a safe
 command (zero twist, or gravity torque) and flagged.
 """
@@ -28,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geoservo.control.gains import Gains
+from geoservo.control.integral import IntegralSettings, integral_shift, integral_term
 from geoservo.control.passivity import PoseControl, geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3
@@ -61,9 +68,17 @@ class SpeedLimits:
 
 @dataclass(frozen=True)
 class LawState:
-    """Internal state of the law: the reference model's twist (velocity drive)."""
+    """Internal state of the law.
+
+    Attributes:
+        xi_ref: (6,) the reference model's twist (velocity drive).
+        z: (6,) the integral of the geometric error (torque drive, N s and N m s).
+        saturated: the previous torque command was clipped (anti-windup).
+    """
 
     xi_ref: FloatArray = field(default_factory=lambda: np.zeros(6))
+    z: FloatArray = field(default_factory=lambda: np.zeros(6))
+    saturated: bool = False
 
 
 @dataclass(frozen=True)
@@ -79,6 +94,9 @@ class Command:
         H_d: desired energy at this state (J).
         saturated: the command was clipped or scaled to a limit.
         safe_fallback: the raw command was not finite and was replaced.
+        u_I: (6,) the integral action's wrench (part of ``u``), zeros when off.
+        H_ext: the energy that never increases: ``H_d``, or with the integral
+            action on, its extended energy ``W`` (J).
     """
 
     drive: str
@@ -91,6 +109,8 @@ class Command:
     H_d: float
     saturated: bool
     safe_fallback: bool
+    u_I: FloatArray = field(default_factory=lambda: np.zeros(6))
+    H_ext: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -106,6 +126,7 @@ class ServoLaw:
         singular_sigma: warn when the smallest singular value of ``J_b`` falls below.
         pose_term: apply the energy shaping towards the taught pose (modes pose,
             hybrid); False for ``image`` mode: gravity compensation + ``u_DI`` + ``u_DC``.
+        integral: integral action (torque drive with ``pose_term``); off when ``Ki = 0``.
     """
 
     gains: Gains = field(default_factory=Gains)
@@ -115,12 +136,19 @@ class ServoLaw:
     limits: SpeedLimits = field(default_factory=SpeedLimits)
     singular_sigma: float = 0.02
     pose_term: bool = True
+    integral: IntegralSettings = field(default_factory=IntegralSettings)
+
+    @property
+    def uses_integral(self) -> bool:
+        """The integral action runs (the servo loop then asks for ``ArmTerms.C_t``)."""
+        return self.integral.enabled and self.drive == "torque" and self.pose_term
 
     def __post_init__(self) -> None:
         if self.drive not in DRIVES:
             raise ValueError(f"controller.drive must be one of {DRIVES}, got {self.drive!r}")
         if not self.dt > 0:
             raise ValueError(f"servo period must be positive, got {self.dt}")
+        integral_shift(self.integral, self.gains)  # validates Kd against Ki
 
     def step(
         self,
@@ -128,8 +156,14 @@ class ServoLaw:
         target: SE3,
         state: LawState,
         u_dc: FloatArray | None = None,
+        target_in_use: SE3 | None = None,
     ) -> tuple[Command, LawState]:
-        """One servo step. Pure: returns the command and the next law state."""
+        """One servo step. Pure: returns the command and the next law state.
+
+        ``target_in_use`` is the equilibrium the law holds when ``u_DC`` moves it
+        off ``target`` (hybrid: the image term's estimate); the integral action
+        integrates the error to it. None: ``target``.
+        """
         if terms.sigma_min < self.singular_sigma:
             log.warning(
                 "near a singularity: smallest singular value of J_b = %.4f (< %.3f); "
@@ -139,12 +173,24 @@ class ServoLaw:
             )
         dc = np.zeros(6) if u_dc is None else np.asarray(u_dc, dtype=np.float64)
         if self.drive == "torque":
-            return self._torque(terms, target, dc), state
+            return self._torque(terms, target, state, dc, target_in_use or target)
         return self._velocity(terms, target, state, dc)
 
-    def _torque(self, terms: ArmTerms, target: SE3, dc: FloatArray) -> Command:
+    def _torque(
+        self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray, target_in_use: SE3
+    ) -> tuple[Command, LawState]:
+        u_i = np.zeros(6)
+        z_next = state.z
+        energy = float("nan")
+        if self.uses_integral:
+            error = geometric_error(terms.T_base_flange, target_in_use, self.gains)
+            it = integral_term(
+                terms, target_in_use, error, self.gains, self.integral, state.z, state.saturated
+            )
+            u_i, energy = it.wrench, it.energy
+            z_next = state.z + self.dt * it.rate
         if self.pose_term:
-            pc = pose_control(terms, target, self.gains, extra_wrench=dc)
+            pc = pose_control(terms, target, self.gains, extra_wrench=dc + u_i)
         else:
             u_di = -self.gains.Kd @ terms.xi
             u_g = terms.J_b_inv.T @ terms.gravity
@@ -162,7 +208,10 @@ class ServoLaw:
             log.error("non-finite torque command replaced by gravity compensation")
             tau = terms.gravity.copy() if np.all(np.isfinite(terms.gravity)) else np.zeros(6)
         clipped = np.clip(tau, -self.effort_limits, self.effort_limits)
-        return Command(
+        saturated = bool(np.any(clipped != tau))
+        if not np.isfinite(energy):
+            energy = pc.H_d
+        cmd = Command(
             drive="torque",
             tau=clipped,
             twist=np.zeros(6),
@@ -171,9 +220,14 @@ class ServoLaw:
             u_DI=pc.u_DI,
             u_DC=dc,
             H_d=pc.H_d,
-            saturated=bool(np.any(clipped != tau)),
+            saturated=saturated,
             safe_fallback=fallback,
+            u_I=u_i,
+            H_ext=energy,
         )
+        if fallback or not np.all(np.isfinite(z_next)):
+            z_next = state.z if np.all(np.isfinite(state.z)) else np.zeros(6)
+        return cmd, LawState(state.xi_ref, z_next, saturated)
 
     def _velocity(
         self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray
@@ -210,6 +264,7 @@ class ServoLaw:
             H_d=kinetic + potential,
             saturated=scale < 1.0,
             safe_fallback=fallback,
+            H_ext=kinetic + potential,
         )
         return cmd, LawState(twist)
 

@@ -209,6 +209,8 @@ class ArmTerms:
         momentum: (6,) conjugate momentum ``p = Mt xi`` (eq. momenta).
         sigma_min: smallest singular value of ``J_b`` (singularity measure).
         manipulability: ``|det J_b|`` (Yoshikawa's measure for a square Jacobian).
+        C_t: (6,6) task-space Coriolis matrix ``J_b^-T (C - M J_b^-1 J_b_dot) J_b^-1``
+            (``Mt_dot - 2 C_t`` skew), only when asked for (``coriolis=True``), else None.
     """
 
     q: FloatArray
@@ -223,6 +225,7 @@ class ArmTerms:
     momentum: FloatArray
     sigma_min: float
     manipulability: float
+    C_t: FloatArray | None = None
 
     @property
     def kinetic_energy(self) -> float:
@@ -235,8 +238,13 @@ class ArmTerms:
         return 0.5 * float(self.qd @ self.M @ self.qd)
 
 
-def compute_terms(model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike) -> ArmTerms:
-    """Evaluate FK, ``J_b``, ``M``, gravity and the task-space quantities at ``(q, qd)``."""
+def compute_terms(
+    model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike, coriolis: bool = False
+) -> ArmTerms:
+    """Evaluate FK, ``J_b``, ``M``, gravity and the task-space quantities at ``(q, qd)``.
+
+    ``coriolis=True`` also fills ``C_t`` (the integral action needs it).
+    """
     qv = np.asarray(q, dtype=np.float64).reshape(6)
     qdv = np.asarray(qd, dtype=np.float64).reshape(6)
     pm = model.pin_model
@@ -250,6 +258,14 @@ def compute_terms(model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike) 
     J_inv, s_min = damped_inverse(J)
     Mt = task_space_mass(M, J_inv)
     xi = J @ qdv
+    C_t = None
+    if coriolis:
+        C = np.asarray(pin.computeCoriolisMatrix(pm, data, qv, qdv))
+        pin.computeJointJacobiansTimeVariation(pm, data, qv, qdv)
+        J_dot = np.asarray(
+            pin.getFrameJacobianTimeVariation(pm, data, model.flange_id, pin.ReferenceFrame.LOCAL)
+        )
+        C_t = J_inv.T @ (C - M @ J_inv @ J_dot) @ J_inv
     return ArmTerms(
         q=qv,
         qd=qdv,
@@ -263,4 +279,5 @@ def compute_terms(model: ArmModel, data: pin.Data, q: ArrayLike, qd: ArrayLike) 
         momentum=J_inv.T @ (M @ qdv),
         sigma_min=s_min,
         manipulability=float(abs(np.linalg.det(J))),
+        C_t=C_t,
     )

@@ -43,6 +43,10 @@ class PlantSettings:
         joint_damping: (6,) viscous joint friction, N m s / rad.
         joint_limits: enforce the URDF joint limits.
         gravity: enable gravity (-9.81 m/s^2 along base z).
+        frictionloss: (6,) Coulomb (dry) joint friction, N m (MuJoCo ``frictionloss``).
+        payload_mass: (kg) a point-like load rigidly fixed to the flange, which the
+            controller's model does not know; 0: none.
+        payload_com: (3,) its centre of mass in the flange frame (m).
     """
 
     timestep: float = 0.001
@@ -51,6 +55,9 @@ class PlantSettings:
     joint_damping: tuple[float, ...] = (0.0,) * 6
     joint_limits: bool = True
     gravity: bool = True
+    frictionloss: tuple[float, ...] = (0.0,) * 6
+    payload_mass: float = 0.0
+    payload_com: tuple[float, ...] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not 0 < self.timestep <= 0.002:
@@ -59,10 +66,14 @@ class PlantSettings:
             raise ValueError(
                 f"plant.integrator must be one of {sorted(_INTEGRATORS)}, got {self.integrator!r}"
             )
-        for name in ("armature", "joint_damping"):
+        for name in ("armature", "joint_damping", "frictionloss"):
             v = getattr(self, name)
             if len(v) != 6 or any(x < 0 for x in v):
                 raise ValueError(f"plant.{name} must be 6 non-negative values, got {v}")
+        if not (np.isfinite(self.payload_mass) and self.payload_mass >= 0):
+            raise ValueError(f"plant.payload.mass must be >= 0 kg, got {self.payload_mass}")
+        if len(self.payload_com) != 3 or not np.all(np.isfinite(self.payload_com)):
+            raise ValueError(f"plant.payload.com must be 3 finite values (m), got {self.payload_com}")
 
 
 _INTEGRATORS = {
@@ -168,6 +179,15 @@ def _add_feature(spec: mujoco.MjSpec, scene: SceneSettings) -> None:
     )
 
 
+def _add_payload(spec: mujoco.MjSpec, plant: PlantSettings) -> None:
+    """A small solid sphere (2 cm radius) of ``payload_mass`` welded to the flange at ``payload_com``."""
+    inertia = 0.4 * plant.payload_mass * 0.02**2
+    body = spec.body(FLANGE_BODY).add_body(name="payload", pos=list(plant.payload_com))
+    body.mass = plant.payload_mass
+    body.inertia = [inertia, inertia, inertia]
+    body.explicitinertial = True
+
+
 def build_plant(
     plant: PlantSettings | None = None,
     camera: CameraMount | None = None,
@@ -195,6 +215,7 @@ def build_plant(
     for i, joint in enumerate(spec.joints):
         joint.armature = plant.armature[i]
         joint.damping = [plant.joint_damping[i], 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
+        joint.frictionloss = plant.frictionloss[i]
         joint.limited = (
             mujoco.mjtLimited.mjLIMITED_TRUE
             if plant.joint_limits
@@ -217,6 +238,8 @@ def build_plant(
         quat=quat.tolist(),
         fovy=camera.intrinsics.fovy_deg,
     )
+    if plant.payload_mass > 0:
+        _add_payload(spec, plant)
     spec.worldbody.add_light(pos=[0.0, 0.0, 3.0], dir=[0.0, 0.0, -1.0])
     _add_feature(spec, scene)
     return spec.compile()

@@ -1,0 +1,157 @@
+"""Integral action (issue 13): task-space Coriolis, anti-windup gate, extended energy along the loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from tests.conftest import INITIAL_Q, TARGET_Q, random_configurations
+
+from geoservo.control import Gains
+from geoservo.control.integral import IntegralSettings, integral_gate, integral_shift
+from geoservo.control.servo_law import LawState, ServoLaw
+from geoservo.lie import SE3
+from geoservo.robot import ArmModel, compute_terms, forward_kinematics
+from geoservo.sim import PlantSettings, Simulator
+
+
+@pytest.fixture(scope="module")
+def arm() -> ArmModel:
+    return ArmModel.build()
+
+
+def test_task_space_coriolis_matches_pinocchio_dynamics_and_is_skew_compatible(arm: ArmModel) -> None:
+    """Mt xi_dot + C_t xi = J_b^-T (tau - G) with qdd from pinocchio's ABA, and Mt_dot - 2 C_t skew."""
+    data = arm.create_data()
+    rng = np.random.default_rng(3)
+    checked = 0
+    for q in random_configurations(40, seed=3):
+        qd = rng.normal(scale=0.8, size=6)
+        terms = compute_terms(arm, data, q, qd, coriolis=True)
+        if terms.sigma_min < 0.05:  # the damped inverse is not an inverse there
+            continue
+        assert terms.C_t is not None
+        tau = rng.normal(scale=5.0, size=6)
+        qdd = np.asarray(pin.aba(arm.pin_model, data, q, qd, tau)).copy()
+        h = 1e-6
+        xi_next = compute_terms(arm, data, q + h * qd, qd + h * qdd).xi
+        xi_prev = compute_terms(arm, data, q - h * qd, qd - h * qdd).xi
+        xi_dot = (xi_next - xi_prev) / (2 * h)
+        lhs = terms.Mt @ xi_dot + terms.C_t @ terms.xi
+        rhs = terms.J_b_inv.T @ (tau - terms.gravity)
+        np.testing.assert_allclose(lhs, rhs, atol=1e-5 * (1 + np.abs(rhs).max()))
+        Mt_dot = (
+            compute_terms(arm, data, q + h * qd, qd).Mt - compute_terms(arm, data, q - h * qd, qd).Mt
+        ) / (2 * h)
+        N = Mt_dot - 2 * terms.C_t
+        np.testing.assert_allclose(N + N.T, 0.0, atol=1e-5 * (1 + np.abs(Mt_dot).max()))
+        checked += 1
+    assert checked >= 20
+    assert compute_terms(arm, data, TARGET_Q, np.zeros(6)).C_t is None  # only when asked for
+
+
+def test_gate_only_ever_stops_a_growing_component() -> None:
+    """sigma_i < 1 only where z_i e_i >= 0 (what keeps dW/dt <= 0), and the windup rules."""
+    s = IntegralSettings(
+        Ki=np.full(6, 1.0), radius=0.1, radius_rotation_deg=10.0, limit_force=5.0, limit_moment=1.0
+    )
+    target = SE3.identity()
+    near = SE3.from_rt(np.eye(3), [0.01, 0.0, 0.0])
+    far = SE3.from_rt(np.eye(3), [0.5, 0.0, 0.0])
+    mid = SE3.from_rt(np.eye(3), [0.15, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        z = rng.normal(size=6)
+        e = rng.normal(size=6)
+        for pose in (near, mid, far):
+            for sat in (False, True):
+                sigma = integral_gate(z, e, s, pose, target, sat)
+                assert np.all((sigma >= 0) & (sigma <= 1))
+                assert np.all(sigma[z * e < 0] == 1.0)
+    z = np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    e = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(integral_gate(z, e, s, near, target, False), 1.0)
+    np.testing.assert_array_equal(integral_gate(z, e, s, near, target, True), 0.0)  # saturated
+    np.testing.assert_array_equal(integral_gate(z, e, s, far, target, False), 0.0)  # beyond 2 radius
+    np.testing.assert_allclose(integral_gate(z, e, s, mid, target, False), 0.5)  # the ramp
+    at_limit = np.array([6.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # |Ki z|_v = 6 N > 5 N
+    sig = integral_gate(at_limit, e, s, near, target, False)
+    np.testing.assert_array_equal(sig, [0, 0, 0, 1, 1, 1])
+    sig = integral_gate(at_limit, -e, s, near, target, False)  # shrinking: free; the others still held
+    np.testing.assert_array_equal(sig, [1, 0, 0, 1, 1, 1])
+
+
+def test_settings_validate_with_clear_messages() -> None:
+    with pytest.raises(ValueError, match=r"controller\.Ki"):
+        IntegralSettings(Ki=np.array([1.0, -1.0, 0, 0, 0, 0]))
+    with pytest.raises(ValueError, match=r"controller\.Ki"):
+        IntegralSettings(Ki=np.ones(5))
+    full_kd = Gains(Kd=np.full((6, 6), 0.1) + np.eye(6))
+    with pytest.raises(ValueError, match="diagonal Kd"):
+        ServoLaw(gains=full_kd, integral=IntegralSettings(Ki=np.ones(6)))
+    assert not IntegralSettings(Ki=np.zeros(6)).enabled
+    assert not ServoLaw(integral=IntegralSettings(), drive="velocity").uses_integral
+    np.testing.assert_allclose(
+        integral_shift(IntegralSettings(Ki=np.full(6, 2.0)), Gains()), [0.1, 0.1, 0.1, 2.0, 2.0, 2.0]
+    )
+
+
+def _closed_loop(
+    arm: ArmModel, law: ServoLaw, q0: np.ndarray, z0: np.ndarray, steps: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sim = Simulator(PlantSettings(joint_damping=(0.0,) * 6))
+    data = arm.create_data()
+    target = forward_kinematics(arm, data, TARGET_Q)
+    shift = integral_shift(law.integral, law.gains)
+    sim.reset(q0)
+    state = LawState(z=z0)
+    W, diss, zs = [], [], []
+    for _ in range(steps):
+        js = sim.joint_state()
+        terms = compute_terms(arm, data, js.q, js.qd, coriolis=True)
+        cmd, state_next = law.step(terms, target, state)
+        w = terms.xi + shift * state.z
+        W.append(cmd.H_ext)
+        diss.append(-float(w @ law.gains.Kd @ w))
+        zs.append(state.z)
+        state = state_next
+        sim.set_torque(cmd.tau)
+        sim.advance(law.dt)
+    sim.close()
+    return np.array(W), np.array(diss), np.array(zs)
+
+
+def test_extended_energy_never_increases_along_the_simulated_closed_loop(arm: ArmModel) -> None:
+    """Exact model, no friction: W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z never rises and
+    dW/dt = -w^T K_d w with the gate open (finite differences along the MuJoCo run),
+    with the integrator started away from zero so that every term of u_I matters."""
+    integral = IntegralSettings(  # gate always open: the balance is an equality
+        Ki=np.array([3.0, 3.0, 3.0, 1.0, 1.0, 1.0]),
+        radius=10.0,
+        radius_rotation_deg=1000.0,
+        speed=1e6,
+        angular_speed=1e6,
+    )
+    law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
+    z0 = np.array([0.5, -0.3, 0.4, 0.05, -0.05, 0.02])
+    W, diss, zs = _closed_loop(arm, law, INITIAL_Q["pose1"], z0, 1500)
+    dt = law.dt
+    assert W[-1] < 0.5 * W[0]
+    assert np.diff(W).max() < 1e-7 * W[0]
+    rate = (W[2:] - W[:-2]) / (2 * dt)
+    err = np.abs(rate - diss[1:-1])
+    # the torque is held over each 1 ms step (zero-order hold): agreement to O(dt)
+    assert err.max() < 1e-2 * np.abs(diss).max()
+    assert np.median(err) < 3e-3 * np.abs(diss).max()
+    assert np.abs(zs[-1] - z0).max() > 0.1  # the integrator did move
+
+
+def test_gate_keeps_the_energy_non_increasing_when_it_closes(arm: ArmModel) -> None:
+    """Default speed gate, a small region and a low force limit (the gate closes on growing
+    components): W still never rises."""
+    integral = IntegralSettings(Ki=np.full(6, 2.0), radius=0.05, radius_rotation_deg=5.0, limit_force=2.0)
+    law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
+    z0 = np.array([0.2, 0.1, -0.1, 0.02, 0.0, -0.02])
+    W, _, zs = _closed_loop(arm, law, INITIAL_Q["pose3"], z0, 1000)
+    assert np.diff(W).max() < 1e-7 * W[0]
+    assert np.linalg.norm(2.0 * zs[:, :3], axis=1).max() < 2.0 + 0.05  # the force limit holds
