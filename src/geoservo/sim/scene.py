@@ -182,7 +182,9 @@ def _add_feature(spec: mujoco.MjSpec, scene: SceneSettings) -> None:
 def _add_payload(spec: mujoco.MjSpec, plant: PlantSettings) -> None:
     """A small solid sphere (2 cm radius) of ``payload_mass`` welded to the flange at ``payload_com``."""
     inertia = 0.4 * plant.payload_mass * 0.02**2
-    body = spec.body(FLANGE_BODY).add_body(name="payload", pos=list(plant.payload_com))
+    body = spec.body(FLANGE_BODY).add_body(name="payload")
+    body.ipos = list(plant.payload_com)  # (setting pos instead leaves ipos unset: MuJoCo 4.1 then misplaces it)
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
     body.mass = plant.payload_mass
     body.inertia = [inertia, inertia, inertia]
     body.explicitinertial = True
