@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
-from tests.conftest import TARGET_Q, random_configurations
 
 from geoservo.cli import main
 from geoservo.control.integral import IntegralSettings
 from geoservo.robot import ArmModel
 from geoservo.scenario import ScenarioError, parse_scenario
 from geoservo.sim import PlantSettings, Simulator
+from tests.conftest import TARGET_Q, random_configurations
 
 BASE = {
     "target": {"q": TARGET_Q.tolist()},
@@ -68,7 +70,7 @@ def test_bad_settings_name_the_field(tables: dict, message: str) -> None:
         parse_scenario(_with(**tables))
 
 
-def test_cli_bad_ki_exits_2_with_one_line(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
+def test_cli_bad_ki_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     f = tmp_path / "s.toml"
     f.write_text(
         "[target]\nq = [2.097886, 0.724312, -0.839503, 2.169444, 1.516691, -3.031637]\n"
@@ -119,6 +121,8 @@ def test_frictionloss_holds_the_arm_against_a_small_torque() -> None:
         sim.reset(TARGET_Q)
         sim.set_torque(np.full(6, 0.5))
         sim.advance(0.5)
-    assert np.abs(sticky.joint_state().q - TARGET_Q).max() < 0.02 * np.abs(free.joint_state().q - TARGET_Q).max()
+    moved_sticky = np.abs(sticky.joint_state().q - TARGET_Q).max()
+    moved_free = np.abs(free.joint_state().q - TARGET_Q).max()
+    assert moved_sticky < 0.02 * moved_free
     sticky.close()
     free.close()

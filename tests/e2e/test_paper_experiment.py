@@ -47,6 +47,8 @@ def test_trajectories_have_the_documented_layout(torque_run: Path) -> None:
             "u": (T, 6),
             "H": (T,),
             "H_d": (T,),
+            "H_ext": (T,),
+            "u_I": (T, 6),
             "geodesic": (T,),
             "delta_p": (T,),
             "delta_R": (T,),
@@ -58,9 +60,11 @@ def test_trajectories_have_the_documented_layout(torque_run: Path) -> None:
             assert np.all(np.isfinite(traj[f"{name}_{key}"]))
         depth = traj[f"{name}_depth"]
         assert depth.ndim == 3 and depth.shape[1:] == (480, 640) and depth.shape[0] >= 5
-        # Theorem 1 at the camera rate: H_d never rises
-        Hd = traj[f"{name}_H_d"]
+        # Theorem 1 at the camera rate: the law's energy never rises (H_d, or with the
+        # integral action on by default, its extended energy W)
+        Hd = traj[f"{name}_H_ext"]
         assert np.diff(Hd).max() <= 1e-6 * Hd[0]
+        assert traj[f"{name}_H_ext"][0] == pytest.approx(traj[f"{name}_H_d"][0])  # z = 0 at start
         assert traj[f"{name}_geodesic"][-1] < traj[f"{name}_geodesic"][0]
 
 

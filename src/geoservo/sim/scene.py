@@ -183,7 +183,8 @@ def _add_payload(spec: mujoco.MjSpec, plant: PlantSettings) -> None:
     """A small solid sphere (2 cm radius) of ``payload_mass`` welded to the flange at ``payload_com``."""
     inertia = 0.4 * plant.payload_mass * 0.02**2
     body = spec.body(FLANGE_BODY).add_body(name="payload")
-    body.ipos = list(plant.payload_com)  # (setting pos instead leaves ipos unset: MuJoCo 4.1 then misplaces it)
+    # the inertial frame, not pos: a body given only pos gets its mass misplaced (MuJoCo 4.1, measured)
+    body.ipos = list(plant.payload_com)
     body.iquat = [1.0, 0.0, 0.0, 0.0]
     body.mass = plant.payload_mass
     body.inertia = [inertia, inertia, inertia]

@@ -1,0 +1,103 @@
+"""The torque drive under model error (issue 13): real MuJoCo plant, the controller's model off it.
+
+What runs (chosen to check each property once, on the smallest set of runs):
+
+* ``pose`` mode, all four paper poses, four plant/model mismatches; the armature
+  errors ride with the mass errors (both at once, the stricter check):
+  ``mass_scale 0.8`` + armature -20 % + RealSense-like noise (the issue's case),
+  ``mass_scale 1.2`` + armature +20 %, a 0.3 kg payload 5 cm off the flange axis,
+  and joint friction (viscous and Coulomb) in the plant only. Pose mode does not
+  look at the depth image, so these runs render a 160x120 camera (same field of view).
+* ``hybrid`` mode, where it matters: the issue's case (from the sagged pose the
+  feature left the region of interest), from the two poses that start farthest
+  in rotation (pose1, pose3), with the full 640x480 camera and the OT term.
+* The integral action off, the issue's case, pose1: it still sags (the failure).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from geoservo.control.integral import IntegralSettings
+from geoservo.experiment import ExperimentResult, run_experiment
+from geoservo.robot.model import DEFAULT_ARMATURE, ArmParameters
+from geoservo.scenario import Scenario, load_scenario
+from geoservo.sim import PlantSettings
+from geoservo.sim.scene import CameraMount
+
+pytestmark = pytest.mark.slow
+
+ARMATURE = np.array(DEFAULT_ARMATURE)
+CASES: dict[str, dict] = {
+    "mass0.8_armature-20_noise": {
+        "model": ArmParameters(mass_scale=0.8, armature=tuple(0.8 * ARMATURE)),
+        "noise": (0.002, 0.02),
+    },
+    "mass1.2_armature+20": {"model": ArmParameters(mass_scale=1.2, armature=tuple(1.2 * ARMATURE))},
+    "payload0.3kg_5cm": {"plant": PlantSettings(payload_mass=0.3, payload_com=(0.05, 0.0, 0.03))},
+    "friction": {
+        "plant": PlantSettings(joint_damping=(0.5,) * 6, frictionloss=(0.3, 0.3, 0.3, 0.1, 0.1, 0.1))
+    },
+}
+
+
+def _scenario(case: str, mode: str, poses: list[str], small_camera: bool, **controller: object) -> Scenario:
+    s = load_scenario()
+    spec = CASES[case]
+    s = replace(
+        s,
+        model=spec.get("model", s.model),
+        plant=spec.get("plant", s.plant),
+        noise=spec.get("noise", s.noise),
+        controller=replace(s.controller, mode=mode, **controller),  # type: ignore[arg-type]
+        run=replace(s.run, snapshot_steps=(0,), max_time=30.0),
+    ).with_initial(poses)
+    if small_camera:
+        intr = s.camera.intrinsics.resized(160, 120)
+        s = replace(s, camera=CameraMount(intrinsics=intr, T_flange_cam=s.camera.T_flange_cam))
+    return s
+
+
+def _final_errors(result: ExperimentResult) -> list[tuple[str, bool, float, float]]:
+    return [
+        (r.name, r.converged, 1e3 * r.last("position_error"), float(np.degrees(r.last("rotation_error"))))
+        for r in result.runs
+    ]
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def pose_mode_case(request: pytest.FixtureRequest) -> tuple[str, ExperimentResult]:
+    case = str(request.param)
+    return case, run_experiment(_scenario(case, "pose", ["pose1", "pose2", "pose3", "pose4"], True))
+
+
+def test_pose_mode_converges_from_all_four_poses_under_model_error(
+    pose_mode_case: tuple[str, ExperimentResult],
+) -> None:
+    case, result = pose_mode_case
+    assert [r.name for r in result.runs] == ["pose1", "pose2", "pose3", "pose4"]
+    for name, converged, mm, deg in _final_errors(result):
+        assert converged, (case, name, mm, deg)
+        assert mm < 1.0 and deg < 0.1, (case, name, mm, deg)
+    for run in result.runs:  # the integrator carries the model error at the end, within its limits
+        u_I = np.asarray(run.rows["u_I"][-1])
+        assert np.all(np.isfinite(u_I)) and np.linalg.norm(u_I[:3]) <= IntegralSettings().limit_force + 1.0
+
+
+def test_hybrid_mode_converges_under_the_issues_model_error() -> None:
+    result = run_experiment(_scenario("mass0.8_armature-20_noise", "hybrid", ["pose1", "pose3"], False))
+    for name, converged, mm, deg in _final_errors(result):
+        assert converged, (name, mm, deg)
+        assert mm < 1.0 and deg < 0.1, (name, mm, deg)
+
+
+def test_without_the_integral_action_the_torque_drive_sags() -> None:
+    s = _scenario(
+        "mass0.8_armature-20_noise", "pose", ["pose1"], True, integral=IntegralSettings(Ki=np.zeros(6))
+    )
+    result = run_experiment(replace(s, run=replace(s.run, max_time=5.0)))
+    (name, converged, mm, _deg) = _final_errors(result)[0]
+    assert not converged and mm > 100.0, (name, mm)
