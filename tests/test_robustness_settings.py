@@ -126,3 +126,12 @@ def test_frictionloss_holds_the_arm_against_a_small_torque() -> None:
     assert moved_sticky < 0.02 * moved_free
     sticky.close()
     free.close()
+
+
+def test_shipped_model_error_scenario_is_the_issues_case() -> None:
+    from geoservo.scenario import load_scenario
+
+    s = load_scenario("model_error")
+    assert s.model.mass_scale == 0.8 and s.noise == (0.002, 0.02)
+    np.testing.assert_allclose(s.model.armature, 0.8 * np.array(ArmModel.build().parameters.armature))
+    assert s.controller.drive == "torque" and s.controller.integral.enabled

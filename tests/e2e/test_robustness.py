@@ -31,11 +31,9 @@ from geoservo.sim.scene import CameraMount
 pytestmark = pytest.mark.slow
 
 ARMATURE = np.array(DEFAULT_ARMATURE)
+ISSUE = load_scenario("model_error")  # shipped: mass_scale 0.8, armature -20 %, noise
 CASES: dict[str, dict] = {
-    "mass0.8_armature-20_noise": {
-        "model": ArmParameters(mass_scale=0.8, armature=tuple(0.8 * ARMATURE)),
-        "noise": (0.002, 0.02),
-    },
+    "mass0.8_armature-20_noise": {"model": ISSUE.model, "noise": ISSUE.noise},
     "mass1.2_armature+20": {"model": ArmParameters(mass_scale=1.2, armature=tuple(1.2 * ARMATURE))},
     "payload0.3kg_5cm": {"plant": PlantSettings(payload_mass=0.3, payload_com=(0.05, 0.0, 0.03))},
     "friction": {
