@@ -53,15 +53,15 @@ Everything here is pure numpy: arm terms and state in, wrench and state out.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from geoservo.control.gains import Gains
-from geoservo.control.passivity import shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
-from geoservo.lie import SE3, SO3
+from geoservo.lie import SE3
 from geoservo.robot.model import ArmTerms
 
 FloatArray = NDArray[np.float64]
@@ -109,14 +109,15 @@ class IntegralSettings:
         return bool(np.any(self.Ki > 0))
 
 
-def integral_shift(settings: IntegralSettings, gains: Gains) -> FloatArray:
+def integral_shift(settings: IntegralSettings, gains: Gains, check: bool = True) -> FloatArray:
     """``Lambda = K_d^-1 K_i`` (6,) as a diagonal; needs a diagonal ``K_d``.
 
     Raises:
-        ValueError: if ``K_d`` is not diagonal while the integral action is on.
+        ValueError: if ``K_d`` is not diagonal while the integral action is on
+            (checked unless ``check=False``: the law checks once, at construction).
     """
     Kd = gains.Kd
-    if settings.enabled and not np.allclose(Kd, np.diag(np.diag(Kd))):
+    if check and settings.enabled and not np.allclose(Kd, np.diag(np.diag(Kd))):
         raise ValueError("controller.Ki: the integral action needs a diagonal Kd (give Kd as 6 values)")
     return np.asarray(settings.Ki / np.diag(Kd), dtype=np.float64)
 
@@ -137,28 +138,26 @@ def integral_gate(
     limit, else a ramp from 1 (within ``radius``) to 0 (beyond ``2 radius``)
     times the speed factor of the body twist ``xi`` (6,) when given.
     """
-    rel = target.inverse() @ pose
-    ratio = max(
-        float(np.linalg.norm(pose.translation - target.translation)) / settings.radius,
-        np.degrees(SO3(rel.rotation).angle()) / settings.radius_rotation_deg,
-    )
-    grow = float(np.clip(2.0 - ratio, 0.0, 1.0))
-    if xi is not None:
-        grow /= (1.0 + (float(np.linalg.norm(xi[:3])) / settings.speed) ** 2) * (
-            1.0 + (float(np.linalg.norm(xi[3:])) / settings.angular_speed) ** 2
-        )
+    # plain floats: this runs at the servo rate
+    cos_angle = 0.5 * (float(np.einsum("ij,ij->", target.rotation, pose.rotation)) - 1.0)
+    angle_deg = math.degrees(math.acos(min(1.0, max(-1.0, cos_angle))))
+    dx = pose.translation - target.translation
+    ratio = max(math.sqrt(float(dx @ dx)) / settings.radius, angle_deg / settings.radius_rotation_deg)
+    grow = min(1.0, max(0.0, 2.0 - ratio))
     if saturated:
         grow = 0.0
+    if xi is not None:
+        v2 = float(xi[:3] @ xi[:3]) / settings.speed**2
+        w2 = float(xi[3:] @ xi[3:]) / settings.angular_speed**2
+        grow /= (1.0 + v2) * (1.0 + w2)
     wrench = settings.Ki * z
-    blocks = np.repeat(
-        [
-            float(np.linalg.norm(wrench[:3])) >= settings.limit_force,
-            float(np.linalg.norm(wrench[3:])) >= settings.limit_moment,
-        ],
-        3,
-    )
-    sigma = np.where(blocks, 0.0, grow)
-    return np.where(z * error < 0.0, 1.0, sigma)
+    sigma = np.full(6, grow)
+    if float(wrench[:3] @ wrench[:3]) >= settings.limit_force**2:
+        sigma[:3] = 0.0
+    if float(wrench[3:] @ wrench[3:]) >= settings.limit_moment**2:
+        sigma[3:] = 0.0
+    sigma[z * error < 0.0] = 1.0
+    return sigma
 
 
 @dataclass(frozen=True)
@@ -169,28 +168,25 @@ class IntegralTerm:
         wrench: (6,) ``u_I`` body wrench (N, N m), to add to ``u_ES + u_DI``.
         rate: (6,) ``z_dot = sigma e``.
         sigma: (6,) the anti-windup gate.
-        energy: extended energy ``W`` (J).
+        shift: (6,) ``Lambda`` (diagonal).
     """
 
     wrench: FloatArray
     rate: FloatArray
     sigma: FloatArray
-    energy: float
+    shift: FloatArray
 
 
 def extended_energy(
-    terms: ArmTerms, target: SE3, gains: Gains, z: FloatArray, shift: FloatArray
+    terms: ArmTerms, potential: float, z: FloatArray, shift: FloatArray
 ) -> float:
-    """``W = 1/2 w^T Mt w + V(g, g_t) + 1/2 z^T Lambda z`` with ``w = xi + Lambda z`` (J).
+    """``W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z`` with ``w = xi + Lambda z`` (J).
 
+    ``potential`` is ``V(g, g_t)``, the shaped potential against the target in use.
     Kinetic part in joint form, ``1/2 (qd + J_b^-1 Lambda z)^T M (...)``, exact near singularities.
     """
     qd_shift = terms.qd + terms.J_b_inv @ (shift * z)
-    return (
-        0.5 * float(qd_shift @ terms.M @ qd_shift)
-        + shaped_potential(terms.T_base_flange, target, gains)
-        + 0.5 * float(z @ (shift * z))
-    )
+    return 0.5 * float(qd_shift @ terms.M @ qd_shift) + potential + 0.5 * float(z @ (shift * z))
 
 
 def integral_term(
@@ -215,14 +211,9 @@ def integral_term(
         raise ValueError(
             "integral action needs the task-space Coriolis matrix: compute_terms(..., coriolis=True)"
         )
-    shift = integral_shift(settings, gains)
+    shift = integral_shift(settings, gains, check=False)
     sigma = integral_gate(z, error, settings, terms.T_base_flange, target, saturated, terms.xi)
     rate = sigma * error
     lz = shift * z
     wrench = -(gyroscopic_matrix(terms.momentum) + terms.C_t + gains.Kd) @ lz - terms.Mt @ (shift * rate)
-    return IntegralTerm(
-        wrench=np.asarray(wrench, dtype=np.float64),
-        rate=rate,
-        sigma=sigma,
-        energy=extended_energy(terms, target, gains, z, shift),
-    )
+    return IntegralTerm(wrench=np.asarray(wrench, dtype=np.float64), rate=rate, sigma=sigma, shift=shift)

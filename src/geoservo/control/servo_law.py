@@ -34,7 +34,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geoservo.control.gains import Gains
-from geoservo.control.integral import IntegralSettings, integral_shift, integral_term
+from geoservo.control.integral import (
+    IntegralSettings,
+    IntegralTerm,
+    extended_energy,
+    integral_shift,
+    integral_term,
+)
 from geoservo.control.passivity import PoseControl, geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3
@@ -137,11 +143,8 @@ class ServoLaw:
     singular_sigma: float = 0.02
     pose_term: bool = True
     integral: IntegralSettings = field(default_factory=IntegralSettings)
-
-    @property
-    def uses_integral(self) -> bool:
-        """The integral action runs (the servo loop then asks for ``ArmTerms.C_t``)."""
-        return self.integral.enabled and self.drive == "torque" and self.pose_term
+    uses_integral: bool = field(init=False, default=False)
+    """The integral action runs (the servo loop then asks for ``ArmTerms.C_t``)."""
 
     def __post_init__(self) -> None:
         if self.drive not in DRIVES:
@@ -149,6 +152,8 @@ class ServoLaw:
         if not self.dt > 0:
             raise ValueError(f"servo period must be positive, got {self.dt}")
         integral_shift(self.integral, self.gains)  # validates Kd against Ki
+        uses = self.integral.enabled and self.drive == "torque" and self.pose_term
+        object.__setattr__(self, "uses_integral", uses)
 
     def step(
         self,
@@ -181,13 +186,13 @@ class ServoLaw:
     ) -> tuple[Command, LawState]:
         u_i = np.zeros(6)
         z_next = state.z
-        energy = float("nan")
+        it: IntegralTerm | None = None
         if self.uses_integral:
             error = geometric_error(terms.T_base_flange, target_in_use, self.gains)
             it = integral_term(
                 terms, target_in_use, error, self.gains, self.integral, state.z, state.saturated
             )
-            u_i, energy = it.wrench, it.energy
+            u_i = it.wrench
             z_next = state.z + self.dt * it.rate
         if self.pose_term:
             pc = pose_control(terms, target, self.gains, extra_wrench=dc + u_i)
@@ -209,8 +214,14 @@ class ServoLaw:
             tau = terms.gravity.copy() if np.all(np.isfinite(terms.gravity)) else np.zeros(6)
         clipped = np.clip(tau, -self.effort_limits, self.effort_limits)
         saturated = bool(np.any(clipped != tau))
-        if not np.isfinite(energy):
-            energy = pc.H_d
+        energy = pc.H_d
+        if it is not None:
+            potential = (
+                pc.H_d - terms.kinetic_energy
+                if target_in_use is target
+                else shaped_potential(terms.T_base_flange, target_in_use, self.gains)
+            )
+            energy = extended_energy(terms, potential, state.z, it.shift)
         cmd = Command(
             drive="torque",
             tau=clipped,
