@@ -7,8 +7,9 @@ import pinocchio as pin
 import pytest
 from tests.conftest import INITIAL_Q, TARGET_Q, random_configurations
 
-from geoservo.control import Gains
+from geoservo.control import Gains, geometric_error
 from geoservo.control.integral import IntegralSettings, integral_gate, integral_shift
+from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import LawState, ServoLaw
 from geoservo.lie import SE3
 from geoservo.robot import ArmModel, compute_terms, forward_kinematics
@@ -155,3 +156,20 @@ def test_gate_keeps_the_energy_non_increasing_when_it_closes(arm: ArmModel) -> N
     W, _, zs = _closed_loop(arm, law, INITIAL_Q["pose3"], z0, 1000)
     assert np.diff(W).max() < 1e-7 * W[0]
     assert np.linalg.norm(2.0 * zs[:, :3], axis=1).max() < 2.0 + 0.05  # the force limit holds
+
+
+def test_the_integrator_runs_on_the_error_to_the_target_in_use(arm: ArmModel) -> None:
+    """Hybrid moves the law's equilibrium to the image estimate: z integrates e(g, g_t), not e(g, g*)."""
+    data = arm.create_data()
+    taught = forward_kinematics(arm, data, TARGET_Q)
+    estimate = taught @ SE3.exp(np.array([0.02, -0.01, 0.01, 0.02, 0.0, -0.03]))
+    terms = compute_terms(arm, data, TARGET_Q, np.zeros(6), coriolis=True)
+    integral = IntegralSettings(Ki=np.full(6, 1.0))
+    law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
+    _, to_taught = law.step(terms, taught, LawState())
+    np.testing.assert_allclose(to_taught.z, 0.0, atol=1e-12)  # at the taught pose at rest: no error
+    cmd, to_estimate = law.step(terms, taught, LawState(), target_in_use=estimate)
+    e_estimate = geometric_error(terms.T_base_flange, estimate, law.gains)
+    np.testing.assert_allclose(to_estimate.z, law.dt * e_estimate)
+    # the extended energy is measured against the target in use too (z = 0: W = V(g, g_t))
+    assert cmd.H_ext == pytest.approx(shaped_potential(terms.T_base_flange, estimate, law.gains))
