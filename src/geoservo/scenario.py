@@ -16,11 +16,14 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
 ``[scene] plate_size, hole_size, plate_thickness, plate_distance,
-backing_distance, backing_size, feature_pose, feature_offset``;
+backing_distance, backing_size, feature_pose, feature_offset, from_depth`` (a recorded depth frame
+whose simulated twin replaces the plate, :mod:`geoservo.sim.twin`);
 ``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
 ``[plant] timestep, integrator, armature, joint_damping, frictionloss, joint_limits,
 payload = { mass, com }``;
-``[model] armature, mass_scale`` (the controller's model; perturb it here).
+``[model] armature, mass_scale`` (the controller's model; perturb it here);
+``[safety]``: the real arm's limits, workspace, tool and controller-side
+settings (keys: :data:`geoservo.hardware.safety.SAFETY_KEYS`).
 A transform is ``{ xyz = [x, y, z], rpy = [roll, pitch, yaw] }`` (m, rad),
 ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
 """
@@ -40,9 +43,11 @@ from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
 from geoservo.control.integral import IntegralSettings
 from geoservo.control.servo_law import SpeedLimits
+from geoservo.hardware.safety import SafetyConfig, safety_config
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmParameters
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
+from geoservo.sim.twin import DepthScene
 
 MODES = ("pose", "hybrid", "image")
 OT_UPDATES = ("every_frame", "init")
@@ -74,8 +79,10 @@ class ControllerSettings:
     limits: SpeedLimits = field(default_factory=SpeedLimits)
     ot_update: str = "every_frame"
     horizon: float = 0.5
-    trust_translation: float = 0.08
-    trust_rotation_deg: float = 8.0
+    trust_translation: float = 0.05
+    trust_rotation_deg: float = 5.0
+    target_rate_translation: float = 0.05
+    target_rate_rotation_deg: float = 5.0
     integral: IntegralSettings = field(default_factory=IntegralSettings)
 
     @property
@@ -116,6 +123,7 @@ class Scenario:
     model: ArmParameters = field(default_factory=ArmParameters)
     transport: dict[str, Any] = field(default_factory=dict)
     noise: tuple[float, float] = (0.0, 0.0)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     source: str = "<memory>"
 
     def with_initial(self, names: list[str]) -> Scenario:
@@ -141,6 +149,7 @@ _TOP = {
     "plant",
     "model",
     "transport",
+    "safety",
 }
 
 
@@ -219,6 +228,8 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             "horizon",
             "trust_translation",
             "trust_rotation_deg",
+            "target_rate_translation",
+            "target_rate_rotation_deg",
         },
         "controller",
     )
@@ -260,8 +271,15 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
         limits=limits,
         ot_update=ot_update,
         horizon=_number(t.get("horizon", 0.5), w + "horizon"),
-        trust_translation=_number(t.get("trust_translation", 0.08), w + "trust_translation"),
-        trust_rotation_deg=_number(t.get("trust_rotation_deg", 8.0), w + "trust_rotation_deg"),
+        **{
+            k: _number(t.get(k, getattr(ControllerSettings, k)), w + k)
+            for k in (
+                "trust_translation",
+                "trust_rotation_deg",
+                "target_rate_translation",
+                "target_rate_rotation_deg",
+            )
+        },
         integral=integral,
     )
 
@@ -310,7 +328,7 @@ def _run(t: Mapping[str, Any]) -> RunSettings:
     )
 
 
-def _scene(t: Mapping[str, Any]) -> SceneSettings:
+def _scene(t: Mapping[str, Any], camera: CameraMount, folder: Path) -> SceneSettings:
     numeric = [
         "plate_size",
         "hole_size",
@@ -319,8 +337,15 @@ def _scene(t: Mapping[str, Any]) -> SceneSettings:
         "backing_distance",
         "backing_size",
     ]
-    _check_keys(t, {*numeric, "feature_pose", "feature_offset"}, "scene")
+    _check_keys(t, {*numeric, "feature_pose", "feature_offset", "from_depth"}, "scene")
     kwargs: dict[str, Any] = {k: _number(t[k], f"scene.{k}") for k in numeric if k in t}
+    if "from_depth" in t:
+        if "feature_pose" in t:
+            raise ScenarioError(
+                "scene.feature_pose: not with scene.from_depth (the recording places the twin); "
+                "remove one of them"
+            )
+        kwargs["from_depth"] = depth_scene(t["from_depth"], camera, folder)
     if "feature_pose" in t:
         kwargs["feature_pose"] = _transform(t["feature_pose"], "scene.feature_pose")
     if "feature_offset" in t:
@@ -329,6 +354,57 @@ def _scene(t: Mapping[str, Any]) -> SceneSettings:
         return SceneSettings(**kwargs)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
+
+
+def depth_scene(value: Any, camera: CameraMount, folder: Path) -> DepthScene:
+    """``[scene] from_depth``: read the recorded frame (one reader: ``live.load_target``).
+
+    A relative path resolves against ``folder`` (the scenario file's). The twin is
+    placed by the file's flange pose and its ``T_flange_cam``, else ``camera.hand_eye``;
+    its intrinsics are the file's, else ``[camera]``'s. The mesh is built here, so a
+    frame with no surface fails now.
+
+    Raises:
+        ScenarioError: missing or unreadable file, no pose, wrong shapes, no valid pixel;
+            the message starts with ``scene.from_depth``.
+    """
+    from geoservo.live import load_target
+    from geoservo.sim.twin import TwinError
+
+    w = "scene.from_depth"
+    if not isinstance(value, str) or not value:
+        raise ScenarioError(f"{w}: expected the path of a depth frame (.npz), got {value!r}")
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        path = folder / path
+    if not path.is_file():
+        raise ScenarioError(
+            f"{w}: file {path} not found (a relative path resolves against the scenario's folder {folder})"
+        )
+    try:
+        frame = load_target(path)
+        T_base_flange = frame.target_pose()
+    except ValueError as exc:  # TargetFileError: the message names the file and the key
+        raise ScenarioError(f"{w}: {exc}") from exc
+    T_flange_cam = camera.T_flange_cam
+    if frame.T_flange_cam is not None:
+        try:
+            T_flange_cam = SE3.from_matrix(frame.T_flange_cam, project=True)
+        except ValueError as exc:
+            raise ScenarioError(f"{w}: {path}: key 'T_flange_cam' is not a rigid transform: {exc}") from exc
+    intrinsics = frame.intrinsics or camera.intrinsics
+    if frame.depth_m.shape != intrinsics.shape:
+        raise ScenarioError(
+            f"{w}: {path}: the depth image is {frame.depth_m.shape[0]}x{frame.depth_m.shape[1]} (HxW) "
+            f"but the camera is {intrinsics.height}x{intrinsics.width} and the file has no intrinsics; "
+            "store fx, fy, cx, cy in the file or set [camera] width and height"
+        )
+    scene = DepthScene(path, frame.depth_m, intrinsics, T_base_flange @ T_flange_cam, frame.q)
+    try:
+        scene.mesh  # noqa: B018 (build it now: bad input fails at parse time)
+    except TwinError as exc:
+        raise ScenarioError(f"{w}: {path}: {exc}") from exc
+    return scene
 
 
 def _camera(t: Mapping[str, Any]) -> CameraMount:
@@ -469,6 +545,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
     seed = data.get("seed", 0)
     if not isinstance(seed, int):
         raise ScenarioError("seed: expected an integer")
+    camera = _camera(_table(data, "camera", ""))
+    folder = Path(source).parent if not source.startswith("<") else Path.cwd()
     return Scenario(
         target_q=target_q,
         initial=tuple(initial),
@@ -476,14 +554,23 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         seed=seed,
         controller=_controller(_table(data, "controller", "")),
         run=_run(_table(data, "run", "")),
-        scene=_scene(_table(data, "scene", "")),
-        camera=_camera(_table(data, "camera", "")),
+        scene=_scene(_table(data, "scene", ""), camera, folder),
+        camera=camera,
         plant=_plant(_table(data, "plant", "")),
         model=_model(_table(data, "model", "")),
         transport=_transport(_table(data, "transport", "")),
         noise=_noise(_table(data, "camera", "")),
+        safety=_safety(_table(data, "safety", "")),
         source=source,
     )
+
+
+def _safety(t: Mapping[str, Any]) -> SafetyConfig:
+    """``[safety]``: parsed by :func:`geoservo.hardware.safety.safety_config` (its errors name the key)."""
+    try:
+        return safety_config(t, where="safety")
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:

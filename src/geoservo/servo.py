@@ -4,7 +4,9 @@ Two clocks (SPEC 4b): the pose law runs on joint state at the servo rate;
 depth frames (and, with the image term, the OT update) come at the camera
 rate. On each camera frame the loop records one row of the trajectory; the
 loop time of a row is the wall time of reading the depth frame, updating the
-image term and computing the command (what the paper reports as 300 ms).
+image term and computing the command (what the paper reports as 300 ms),
+recorded with its two parts: reading (or rendering) the depth frame, and the
+compute (arm terms, image estimate and law).
 The loop stops when the paper's distance and the plain errors are all below
 their tolerances (Algorithm 1), or at ``max_time``.
 """
@@ -20,6 +22,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import Command, LawState, ServoLaw
 from geoservo.dynamics.port_hamiltonian import hamiltonian
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
@@ -127,10 +130,8 @@ def _send(arm: Arm, cmd: Command) -> None:
 
 
 def _target_in_use(image_term: ImageTerm | None) -> SE3 | None:
-    """The equilibrium ``u_DC`` moves the law to (hybrid: the image estimate), or None."""
-    if image_term is None or image_term.taught is None:
-        return None
-    return image_term.estimate
+    """The equilibrium ``u_DC`` moves the law to (hybrid: ``g_hat``), or None."""
+    return None if image_term is None else image_term.target_in_use
 
 
 def run_servo(
@@ -167,6 +168,7 @@ def run_servo(
     frame_index = 0
     snapshots = set(settings.snapshot_steps)
     last_frame: DepthFrame | None = None
+    injected = 0.0  # energy injected by target updates since the previous row (J)
     try:
         while True:
             now = pacer.now()
@@ -174,6 +176,7 @@ def run_servo(
             wall0 = time.perf_counter()
             if on_camera:
                 last_frame = camera.read_depth()
+            wall_read = time.perf_counter()
             js = arm.read_joint_state()
             terms = compute_terms(model, data, js.q, js.qd, coriolis=law.uses_integral)
             info = None
@@ -181,11 +184,16 @@ def run_servo(
             if image_term is not None:
                 if on_camera and last_frame is not None:
                     info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                injected += image_term.advance(terms.T_base_flange, dt, law.gains)
                 u_dc = image_term.wrench(terms, law.gains)
             cmd, law_state = law.step(terms, target, law_state, u_dc, _target_in_use(image_term))
             if on_camera:
-                loop_ms = 1e3 * (time.perf_counter() - wall0)
-                dist = pose_distance(terms.T_base_flange, target, np.linalg.inv(terms.Mt))
+                wall_end = time.perf_counter()
+                loop_ms = 1e3 * (wall_end - wall0)
+                dist = pose_distance(terms.T_base_flange, target, terms.Mt_inv)
+                offset = (
+                    0.0 if image_term is None else image_term.energy_offset(terms.T_base_flange, law.gains)
+                )
                 run.append(
                     t=now - t0,
                     q=js.q,
@@ -194,8 +202,13 @@ def run_servo(
                     u=cmd.u,
                     u_ES=cmd.u_ES,
                     u_DI=cmd.u_DI,
+                    u_gravity=cmd.u_gravity,
                     H=hamiltonian(terms, potential_energy(model, data, js.q)),
-                    H_d=cmd.H_d,
+                    H_d=cmd.H_d + offset,
+                    H_d_taught=cmd.H_d
+                    if law.pose_term
+                    else cmd.H_d + shaped_potential(terms.T_base_flange, target, law.gains),
+                    energy_injected=injected,
                     H_ext=cmd.H_ext,
                     u_I=cmd.u_I,
                     geodesic=dist.geodesic,
@@ -206,6 +219,8 @@ def run_servo(
                     kinetic=terms.kinetic_energy,
                     sigma_min=terms.sigma_min,
                     loop_ms=loop_ms,
+                    read_ms=1e3 * (wall_read - wall0),
+                    compute_ms=1e3 * (wall_end - wall_read),
                 )
                 remaining = None
                 if image_term is not None:
@@ -222,6 +237,7 @@ def run_servo(
                         remaining_position=np.nan if remaining is None else remaining[0],
                         remaining_rotation=np.nan if remaining is None else remaining[1],
                     )
+                injected = 0.0
                 if frame_index in snapshots and last_frame is not None:
                     run.depth.append(last_frame.depth.astype(np.float32))
                     run.depth_t.append(now - t0)
