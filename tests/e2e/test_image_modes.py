@@ -21,8 +21,10 @@ def _errors_to(T_flange: np.ndarray, T_true: SE3) -> tuple[float, float]:
 
 def assert_energy_inequality(traj: dict, name: str, *, injects: bool) -> float:
     """The hybrid law's inequality along a run: N_H_d[k+1] - N_H_d[k] <= N_energy_injected[k+1]
-    (H_d against the target in use), up to integration error; returns the worst margin (J)."""
-    Hd, inj = traj[f"{name}_H_d"], traj[f"{name}_energy_injected"]
+    (H_d against the target in use), up to integration error; returns the worst margin (J).
+    With the torque drive's integral action (issue 13) the energy that obeys it is the
+    extended energy N_H_ext (= N_H_d when the integrator is off or unused)."""
+    Hd, inj = traj[f"{name}_H_ext"], traj[f"{name}_energy_injected"]
     assert Hd.shape == inj.shape == traj[f"{name}_t"].shape
     worst = float(np.max(np.diff(Hd) - inj[1:]))
     assert worst <= 1e-4 * max(float(Hd.max()), 1e-3), (name, worst)

@@ -109,8 +109,9 @@ class Command:
         saturated: the command was clipped or scaled to a limit.
         safe_fallback: the raw command was not finite and was replaced.
         u_I: (6,) the integral action's wrench (part of ``u``), zeros when off.
-        H_ext: the energy that never increases: ``H_d``, or with the integral
-            action on, its extended energy ``W`` (J).
+        H_ext: the energy that never increases between target updates, against the
+            target in use: ``H_d``, or with the integral action on, its extended
+            energy ``W`` (J).
     """
 
     drive: str
@@ -188,7 +189,7 @@ class ServoLaw:
         dc = np.zeros(6) if u_dc is None else np.asarray(u_dc, dtype=np.float64)
         if self.drive == "torque":
             return self._torque(terms, target, state, dc, target_in_use or target)
-        return self._velocity(terms, target, state, dc)
+        return self._velocity(terms, target, state, dc, target_in_use or target)
 
     def _torque(
         self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray, target_in_use: SE3
@@ -224,13 +225,10 @@ class ServoLaw:
         clipped = np.clip(tau, -self.effort_limits, self.effort_limits)
         saturated = bool(np.any(clipped != tau))
         energy = pc.H_d
+        if self.pose_term and target_in_use is not target:
+            energy = terms.kinetic_energy + shaped_potential(terms.T_base_flange, target_in_use, self.gains)
         if it is not None:
-            potential = (
-                pc.H_d - terms.kinetic_energy
-                if target_in_use is target
-                else shaped_potential(terms.T_base_flange, target_in_use, self.gains)
-            )
-            energy = extended_energy(terms, potential, state.z, it.shift)
+            energy = extended_energy(terms, energy - terms.kinetic_energy, state.z, it.shift)
         cmd = Command(
             drive="torque",
             tau=clipped,
@@ -251,8 +249,8 @@ class ServoLaw:
         return cmd, LawState(state.xi_ref, state.Mt_prev, z_next, saturated)
 
     def _velocity(
-        self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray
-    ) -> tuple[Command, LawState]:
+        self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray, target_in_use: SE3
+) -> tuple[Command, LawState]:
         g = self.gains
         Mt = terms.Mt
         xi = state.xi_ref
@@ -290,7 +288,12 @@ class ServoLaw:
             H_d=kinetic + potential,
             saturated=scale < 1.0,
             safe_fallback=fallback,
-            H_ext=kinetic + potential,
+            H_ext=kinetic
+            + (
+                potential
+                if target_in_use is target or not self.pose_term
+                else shaped_potential(terms.T_base_flange, target_in_use, g)
+            ),
         )
         return cmd, LawState(twist, Mt)
 
