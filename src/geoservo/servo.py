@@ -129,6 +129,11 @@ def _send(arm: Arm, cmd: Command) -> None:
         arm.send_body_velocity(cmd.twist)
 
 
+def _target_in_use(image_term: ImageTerm | None) -> SE3 | None:
+    """The equilibrium ``u_DC`` moves the law to (hybrid: ``g_hat``), or None."""
+    return None if image_term is None else image_term.target_in_use
+
+
 def run_servo(
     name: str,
     arm: Arm,
@@ -173,7 +178,7 @@ def run_servo(
                 last_frame = camera.read_depth()
             wall_read = time.perf_counter()
             js = arm.read_joint_state()
-            terms = compute_terms(model, data, js.q, js.qd)
+            terms = compute_terms(model, data, js.q, js.qd, coriolis=law.uses_integral)
             info = None
             u_dc = None
             if image_term is not None:
@@ -181,7 +186,7 @@ def run_servo(
                     info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
                 injected += image_term.advance(terms.T_base_flange, dt, law.gains)
                 u_dc = image_term.wrench(terms, law.gains)
-            cmd, law_state = law.step(terms, target, law_state, u_dc)
+            cmd, law_state = law.step(terms, target, law_state, u_dc, _target_in_use(image_term))
             if on_camera:
                 wall_end = time.perf_counter()
                 loop_ms = 1e3 * (wall_end - wall0)
@@ -204,6 +209,8 @@ def run_servo(
                     if law.pose_term
                     else cmd.H_d + shaped_potential(terms.T_base_flange, target, law.gains),
                     energy_injected=injected,
+                    H_ext=cmd.H_ext,
+                    u_I=cmd.u_I,
                     geodesic=dist.geodesic,
                     delta_p=dist.delta_p,
                     delta_R=dist.delta_R,
