@@ -30,6 +30,10 @@ import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics
 
+#: default working resolution of this offline command per measure kind (the closed loop's
+#: default is 30 x 40 for both: camera rate)
+OFFLINE_RESOLUTION = {"grid": (60, 80), "cloud": (30, 40)}
+
 
 class _BadInputError(Exception):
     pass
@@ -173,7 +177,7 @@ def _cmd_transport(args: argparse.Namespace) -> int:
         try:
             measure = MeasureSettings(
                 kind=args.kind,
-                resolution=tuple(args.resolution),
+                resolution=tuple(args.resolution or OFFLINE_RESOLUTION[args.kind]),
                 roi_band=tuple(args.band) if args.band else None,
                 roi_margin=args.margin,
             )
@@ -240,8 +244,9 @@ def register(subparsers: Any) -> None:
     )  # fmt: skip
     p.add_argument("--margin", type=float, default=0.10, help="auto band margin (m)")
     p.add_argument(
-        "--resolution", type=int, nargs=2, metavar=("ROWS", "COLS"), default=(60, 80),
-        help="working resolution (default 60 80)",
+        "--resolution", type=int, nargs=2, metavar=("ROWS", "COLS"), default=None,
+        help="working resolution (default 60 80 for grid, 30 40 for cloud: its dense solver grows "
+        "with the square of the cells)",
     )  # fmt: skip
     p.add_argument("--epsilon", type=float, default=None, help="entropic regularisation")
     p.add_argument("--tau", type=float, default=None, help="marginal relaxation")
