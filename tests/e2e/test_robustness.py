@@ -11,7 +11,7 @@ What runs (chosen to check each property once, on the smallest set of runs):
   look at the depth image, so these runs render a 160x120 camera (same field of view).
 * ``hybrid`` mode, where it matters: the issue's case (from the sagged pose the
   feature left the region of interest), from pose1, with the full 640x480 camera
-  and the OT term (measured: all four poses behave alike, 27-28 s to converge).
+  and the OT term (measured: all four poses behave alike, 19 s to converge after the issue-9 merge).
 * The integral action off, the issue's case, pose1: it still sags (the failure).
 """
 
