@@ -10,7 +10,7 @@ Schaft, Castanos and Astolfi; integral action on the non-passive output
 ``e`` made passive through a shifted velocity, cf. Donaire & Junco 2009,
 Romero, Donaire & Ortega 2013). State ``z`` (6,), the integral of the
 geometric error ``e = e(g, g_t)`` against the target in use ``g_t``
-(the taught pose, or the image term's estimate in ``hybrid``):
+(the taught pose, or in ``hybrid`` the filtered target estimate ``g_hat``):
 
     z_dot = sigma * e                                   (component-wise gate sigma in [0, 1])
     Lambda = K_d^-1 K_i                                 (diagonal; Lambda z is a twist)

@@ -176,7 +176,7 @@ class ServoLaw:
         """One servo step. Pure: returns the command and the next law state.
 
         ``target_in_use`` is the equilibrium the law holds when ``u_DC`` moves it
-        off ``target`` (hybrid: the image term's estimate); the integral action
+        off ``target`` (hybrid: the filtered estimate ``g_hat``); the integral action
         integrates the error to it. None: ``target``.
         """
         if terms.sigma_min < self.singular_sigma:
