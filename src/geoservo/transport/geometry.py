@@ -15,7 +15,7 @@ one new class registered in :data:`GEOMETRIES` (and named in ``MeasureSettings.k
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from geoservo.camera_model import back_project_pixels
 from geoservo.transport.cells import bilinear, project_cells, splat
-from geoservo.transport.cloud import sinkhorn
+from geoservo.transport.cloud import CloudTransport, sinkhorn
 from geoservo.transport.grid import sinkhorn_grid
 from geoservo.transport.measure import DepthMeasure
 
@@ -223,10 +223,18 @@ class CloudGeometry(MeasureGeometry):
                 )
             if g0.shape == (len(b),):
                 init_c = (f_img[cells[keep_a, 0], cells[keep_a, 1]], g0[keep_b])
-        res = sinkhorn(
-            X[keep_a], a[keep_a], tgt.points[keep_b], b[keep_b], epsilon=s.eps, tau=s.tau_value,
-            tol=s.tol, max_iter=s.max_iter, init=init_c,
-        )  # fmt: skip
+        def run(start: Potentials | None) -> CloudTransport:
+            return sinkhorn(
+                X[keep_a], a[keep_a], tgt.points[keep_b], b[keep_b], epsilon=s.eps, tau=s.tau_value,
+                tol=s.tol, max_iter=s.max_iter, init=start,
+            )  # fmt: skip
+
+        res = run(init_c)
+        if init_c is not None and not res.converged:
+            # a warm start far from the new problem can stall the dense solver (no epsilon
+            # annealing from a warm start): solve again cold, which anneals
+            cold = run(None)
+            res = replace(cold, iterations=cold.iterations + res.iterations)
         T, m = res.barycentric_map()
         with np.errstate(invalid="ignore", divide="ignore"):
             blur = (res.plan @ target.blur[keep_b]) / m[:, None]  # the blur where the plan lands
