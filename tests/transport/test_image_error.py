@@ -209,8 +209,9 @@ def test_solver_out_of_iterations_is_flagged_not_raised(scene: Scene, kind: Meas
     err = estimate_image_error(scene.frame("x+2cm, ry-3deg"), scene.intr, target, settings)
     assert err.converged is False
     assert np.all(np.isfinite(err.F.matrix))
-    # one capped sweep per co-visible re-solve
-    assert err.iterations == settings.refinements == err.refinements
+    # one capped sweep per co-visible re-solve (cloud: plus one cold retry of a stalled warm start)
+    assert err.refinements == settings.refinements
+    assert settings.refinements <= err.iterations <= 2 * settings.refinements
 
 
 def test_frame_without_the_feature_is_a_clear_error(scene: Scene) -> None:
