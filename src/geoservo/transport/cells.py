@@ -15,8 +15,9 @@ FloatArray = NDArray[np.float64]
 
 
 def bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:
-    """``img`` (H, W) at fractional cells ``(r, c)``, clamped to the grid."""
-    H, W = img.shape
+    """``img`` (H, W) or a stack (K, H, W) at fractional cells ``(r, c)`` (n,), clamped to the
+    grid: (n,) or (K, n). A stack shares one set of weights (one pass for K tables)."""
+    H, W = img.shape[-2:]
     r = np.clip(r, 0.0, H - 1.0)
     c = np.clip(c, 0.0, W - 1.0)
     r0 = np.minimum(np.floor(r).astype(np.intp), H - 2 if H > 1 else 0)
@@ -26,10 +27,10 @@ def bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:
     r1 = np.minimum(r0 + 1, H - 1)
     c1 = np.minimum(c0 + 1, W - 1)
     return np.asarray(
-        (1 - fr) * (1 - fc) * img[r0, c0]
-        + (1 - fr) * fc * img[r0, c1]
-        + fr * (1 - fc) * img[r1, c0]
-        + fr * fc * img[r1, c1],
+        (1 - fr) * (1 - fc) * img[..., r0, c0]
+        + (1 - fr) * fc * img[..., r0, c1]
+        + fr * (1 - fc) * img[..., r1, c0]
+        + fr * fc * img[..., r1, c1],
         dtype=np.float64,
     )
 

@@ -150,15 +150,16 @@ class GridGeometry(MeasureGeometry):
         # the map's displacement at each carried point: mass-weighted bilinear interpolation
         d_r = np.where(has, T_row - np.arange(shape[0])[:, None], 0.0) * wts
         d_c = np.where(has, T_col - np.arange(shape[1])[None, :], 0.0) * wts
-        den = bilinear(wts, r0, c0)
+        den, num_r, num_c = bilinear(np.stack([wts, d_r, d_c]), r0, c0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            tr = r0 + bilinear(d_r, r0, c0) / den
-            tc = c0 + bilinear(d_c, r0, c0) / den
+            tr = r0 + num_r / den
+            tc = c0 + num_c / den
         tr = np.where((den > 0) & (a > 0), tr, np.nan)
         tc = np.where((den > 0) & (a > 0), tc, np.nan)
         ok = np.isfinite(tr)
-        tr[ok] -= bilinear(target.blur[0], tr[ok], tc[ok])
-        tc[ok] -= bilinear(target.blur[1], tr[ok], tc[ok])
+        blur_r, blur_c = bilinear(target.blur, tr[ok], tc[ok])  # the target's own blur there
+        tr[ok] -= blur_r
+        tc[ok] -= blur_c
         z = np.full(len(tr), np.nan)
         z[ok] = target.depth_at(tr[ok], tc[ok])
         return Correspondences(

@@ -48,6 +48,7 @@ scene and real RealSense frame) and the table that chose this method.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -190,13 +191,30 @@ class TargetMeasure:
     def resolution(self) -> tuple[int, int]:
         return (int(self.measure.mass.shape[0]), int(self.measure.mass.shape[1]))
 
+    @functools.cached_property
+    def depth_tables(self) -> FloatArray:
+        """(5, H, W) ``depth_valid_sum, valid_weight, depth_filled, depth_rows, depth_cols``:
+        what the depth interpolation and its gradient read, stacked for one bilinear pass."""
+        return np.stack(
+            [self.depth_valid_sum, self.valid_weight, self.depth_filled, self.depth_rows, self.depth_cols]
+        )
+
+    @functools.cached_property
+    def edge_tables(self) -> FloatArray:
+        """(2, H, W) ``edge_rows, edge_cols`` stacked."""
+        return np.stack([self.edge_rows, self.edge_cols])
+
+    def depth_and_gradient_at(self, rows: FloatArray, cols: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Target depth (m) at fractional cells (bilinear over the valid cells, nearest
+        otherwise) and its gradient (2, n) along rows and columns (m per cell)."""
+        num, den, near, g_r, g_c = bilinear(self.depth_tables, rows, cols)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = np.where(den > 1e-6, num / np.maximum(den, 1e-300), near)
+        return z, np.stack([g_r, g_c])
+
     def depth_at(self, rows: FloatArray, cols: FloatArray) -> FloatArray:
         """Target depth (m) at fractional cells: bilinear over the valid cells, nearest otherwise."""
-        num = bilinear(self.depth_valid_sum, rows, cols)
-        den = bilinear(self.valid_weight, rows, cols)
-        near = bilinear(self.depth_filled, rows, cols)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(den > 1e-6, num / np.maximum(den, 1e-300), near)
+        return self.depth_and_gradient_at(rows, cols)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -317,7 +335,7 @@ def _left_jacobian(P: FloatArray) -> FloatArray:
 
 
 #: Gauss-Newton steps of the joint fit per re-solve
-FIT_STEPS = 3
+FIT_STEPS = 2
 
 
 def joint_fit(
@@ -362,9 +380,8 @@ def joint_fit(
         z = Q[:, 2]
         rr, cc = project_cells(intr, Q)
         ok = np.isfinite(rr) & np.isfinite(cc)
-        z_t = np.where(ok, target.depth_at(np.nan_to_num(rr), np.nan_to_num(cc)), z)
-        g_r = bilinear(target.depth_rows, np.nan_to_num(rr), np.nan_to_num(cc))
-        g_c = bilinear(target.depth_cols, np.nan_to_num(rr), np.nan_to_num(cc))
+        z_at, (g_r, g_c) = target.depth_and_gradient_at(np.nan_to_num(rr), np.nan_to_num(cc))
+        z_t = np.where(ok, z_at, z)
         zs = np.where(ok, z, 1.0)
         # d(z*(pi(Q)) - Q_z)/dQ = grad z* . d pi / dQ - e_z
         row = np.stack(
@@ -457,8 +474,7 @@ def _refine(
         dF = weighted_procrustes(Xp[ok], Y[ok], w_fit)
         if s.fit == "edges" and edge_max > 0:
             tr, tc = step.image_cells[ok, 0], step.image_cells[ok, 1]
-            gr = bilinear(target.edge_rows, tr, tc)
-            gc = bilinear(target.edge_cols, tr, tc)
+            gr, gc = bilinear(target.edge_tables, tr, tc)
             g = np.hypot(gr, gc)
             normals = np.stack([gc, gr, np.zeros_like(g)], axis=1) / np.maximum(g, 1e-300)[:, None]
             seen = bilinear(target.valid_weight, np.nan_to_num(rr), np.nan_to_num(cc))
