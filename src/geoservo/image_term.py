@@ -86,8 +86,8 @@ class ImageServoSettings:
         target_rate_translation: (m/s) hybrid: the target estimate moves at most this fast.
         target_rate_rotation: (rad/s) the same for rotation.
         trust_translation: (m) largest correction accepted (hybrid) or applied per frame (image).
-            The default 5 cm, 5 deg is where one solve was measured to still remove >= 70 %
-            of a known camera motion in every direction tried on the paper scene (README).
+            The default 5 cm, 5 deg lies inside the one-solve contraction range measured in
+            the README (the trust-region radius table).
         trust_rotation: (rad) the same for rotation.
         image: measure and solver settings.
     """

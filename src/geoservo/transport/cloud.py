@@ -26,10 +26,10 @@ non-negative, so the product is exact to rounding; only negligible entries are f
 (subnormal numbers would make the products ~50x slower). Points without mass are left out
 of the iteration and get their c-transform potentials at the end.
 
-Precision (measured): cold-start annealing stages and the first part of the final stage
-run in float32 (a kernel build and a product cost half as much), down to a marginal error
-of ``max(1e-4, 5e-7 max C / eps)`` that float32 rounding of the exponents still allows;
-the final iterations, the plan and the cost are float64.
+Precision: cold-start annealing stages and the first part of the final stage run in
+float32 (cheaper kernel builds and products; README, "Solver precision"), down to a
+marginal error of ``max(1e-4, 5e-7 max C / eps)`` that float32 rounding of the exponents
+still allows; the final iterations, the plan and the cost are float64.
 """
 
 from __future__ import annotations

@@ -322,8 +322,8 @@ def sinkhorn_grid(
     ``C((i,j),(k,l)) = spacing^2 ((i-k)^2 + (j-l)^2)``, by log-domain separable Sinkhorn
     updates (module docstring), Anderson-accelerated, with epsilon scaling from the squared
     grid diameter on a cold start. Everything is float64: the kernel products are two
-    (H x H)(H x W)(W x W) matrix products, too small for float32 to pay (measured: 33 vs
-    19 us per product at 60 x 80, against ~150 us per sweep in total).
+    (H x H)(H x W)(W x W) matrix products, too small for float32 to pay (README, "Solver
+    precision").
 
     Args:
         A: (H, W) non-negative source masses (zero = no mass), not all zero.

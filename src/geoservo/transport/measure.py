@@ -76,15 +76,10 @@ class MeasureSettings:
 
     Attributes:
         kind: ``"grid"`` (pixel-grid histogram, separable-kernel solver; the paper's form and
-            the default: it servoes best by our measurement on the simulated reference
-            scene - it removes more of a known 2 cm / 3 deg camera motion in one solve than
-            ``"cloud"`` at the same resolution and solves faster, see
-            :mod:`geoservo.transport.image_error`) or ``"cloud"`` (camera-frame 3-D
-            points, dense solver).
+            the default) or ``"cloud"`` (camera-frame 3-D points, dense solver). The
+            README's "The image term" section compares the two.
         resolution: working (rows, cols); must divide the image size. Default (30, 40):
-            16 x 16 pixel blocks of a 480 x 640 image (camera rate; (60, 80) is more
-            accurate per solve and about 3 times slower, see
-            :mod:`geoservo.transport.image_error`).
+            16 x 16 pixel blocks of a 480 x 640 image (the README compares it with (60, 80)).
         mass: ``"depth"`` (the paper: mass = depth) or ``"uniform"`` (mass = 1 per pixel).
         roi_band: (near, far) depth band in metres, or None to take it from the taught
             target (:func:`auto_roi_band`).
