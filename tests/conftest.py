@@ -34,3 +34,14 @@ def random_configurations(n: int, seed: int = 0) -> np.ndarray:
     lo = np.array([-3.0, -2.0, -3.8, -3.0, -1.6, -3.0])
     hi = np.array([3.0, 2.0, 0.1, 3.0, 3.0, 3.0])
     return rng.uniform(lo, hi, size=(n, 6))
+
+
+@pytest.fixture(scope="session")
+def paper_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``geoservo run`` of the paper's scenario (torque drive, all four poses, figures):
+    one run shared by every test that checks it (its output folder)."""
+    from geoservo.cli import main
+
+    out = tmp_path_factory.mktemp("paper")
+    assert main(["run", "--out", str(out), "-q"]) == 0
+    return out

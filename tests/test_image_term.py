@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geoservo.control import Gains, geometric_error
-from geoservo.control.passivity import shaped_potential
-from geoservo.control.steering import steering_acceleration
+from geoservo.control import Gains
+from geoservo.control.passivity import energy_shaping, shaped_potential
+from geoservo.control.steering import min_energy_input
 from geoservo.experiment import teach
 from geoservo.image_term import ImageServoSettings, ImageTerm
 from geoservo.lie import SE3, SO3
-from geoservo.robot import ArmModel, compute_terms
+from geoservo.robot import ArmModel, ArmTerms, compute_terms
 from geoservo.scenario import load_scenario
 from geoservo.sim import Simulator
 from geoservo.transport.image_error import ImageTermSettings, prepare_target
@@ -106,32 +106,45 @@ def test_image_mode_clips_to_the_trust_region(world: dict) -> None:
 
 
 def test_hybrid_u_dc_moves_the_equilibrium_to_the_target_in_use(world: dict) -> None:
-    """hybrid: u_DC = e(g, g*) - e(g, g_hat), so u_ES(g*) + u_DC = u_ES(g_hat); image: steering."""
+    """hybrid: u_ES(g*) + u_DC = u_ES(g_hat), the pose law towards the target in use."""
     term = _term(world, mode="hybrid", horizon=0.7)
-    model = world["model"]
-    rng = np.random.default_rng(0)
-    terms = compute_terms(
-        model,
-        model.create_data(),
-        np.asarray(world["scenario"].target_q) + rng.normal(scale=0.02, size=6),
-        rng.normal(scale=0.1, size=6),
-    )
+    terms = _perturbed_terms(world)
     est = world["D"] @ world["taught"].T_base_flange
     term.estimate = est
     gains = Gains()
-    g = terms.T_base_flange
     # before the filter moves, g_hat = g*: no compensation
     np.testing.assert_array_equal(term.wrench(terms, gains), np.zeros(6))
     term.target_in_use = est
-    expected = geometric_error(g, world["taught"].T_base_flange, gains) - geometric_error(g, est, gains)
-    np.testing.assert_allclose(term.wrench(terms, gains), expected, atol=1e-12)
-    img = _term(world, mode="image", horizon=0.7)
+    u_es_taught = energy_shaping(terms, world["taught"].T_base_flange, gains)[1]
+    u_es_hat = energy_shaping(terms, est, gains)[1]
+    np.testing.assert_allclose(u_es_taught + term.wrench(terms, gains), u_es_hat, atol=1e-10)
+    assert np.linalg.norm(u_es_hat - u_es_taught) > 0.1  # not vacuous: the equilibrium moved
+
+
+def test_image_u_dc_is_the_gramian_minimum_energy_input(world: dict) -> None:
+    """image: u_DC = Mt a, a the minimum-energy input of the per-axis double integrator that
+    brings the remaining motion zeta = log(g^-1 g_img) and the twist to rest in h, computed
+    from the Gramian (Van Loan's block exponential), not from the time-to-go formula."""
+    h = 0.7
+    img = _term(world, mode="image", horizon=h)
+    terms = _perturbed_terms(world)
+    est = world["D"] @ world["taught"].T_base_flange
     img.estimate = est
-    np.testing.assert_allclose(
-        img.wrench(terms, gains),
-        terms.Mt @ steering_acceleration((g.inverse() @ est).log(), terms.xi, 0.7),
-        atol=1e-12,
-    )
+    zeta = (terms.T_base_flange.inverse() @ est).log()
+    A, B = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
+    # per axis: state (motion made so far minus the motion to make, velocity) -> (0, 0)
+    a = np.array([min_energy_input(A, B, [-zeta[i], terms.xi[i]], [0.0, 0.0], h)[0] for i in range(6)])
+    u_dc = img.wrench(terms, Gains())
+    np.testing.assert_allclose(u_dc, terms.Mt @ a, rtol=1e-8, atol=1e-10)
+    assert np.linalg.norm(u_dc) > 1e-3
+
+
+def _perturbed_terms(world: dict) -> ArmTerms:
+    """Arm terms near the target, moving (seeded)."""
+    model = world["model"]
+    rng = np.random.default_rng(0)
+    q = np.asarray(world["scenario"].target_q) + rng.normal(scale=0.02, size=6)
+    return compute_terms(model, model.create_data(), q, rng.normal(scale=0.1, size=6))
 
 
 def test_target_filter_is_rate_limited_and_logs_the_energy_it_injects(world: dict) -> None:

@@ -12,11 +12,9 @@ import numpy as np
 import pytest
 
 from geoservo.cli_live import register
-from geoservo.experiment import run_experiment
 from geoservo.hardware.replay import ReplayCamera
 from geoservo.live import Hooks, load_target, parse_camera_spec
 from geoservo.robot.model import ArmModel, forward_kinematics
-from geoservo.scenario import load_scenario
 from geoservo.servo import RunLog
 from geoservo.sim.scene import CameraMount
 
@@ -123,7 +121,8 @@ def test_teach_xarm_keeps_invalid_pixels_zero(tmp_path: Path, reference_dir: Pat
 # ----- 2. servo in the simulator: the loop of `geoservo run` ----------------------
 
 
-def test_servo_sim_converges_like_run_experiment(taught: Path, tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_servo_sim_converges_like_run_experiment(taught: Path, tmp_path: Path, paper_run: Path) -> None:
     out = tmp_path / "out"
     rc = cli(
         "servo", "--arm", "sim", "--camera", "sim", "--target", taught,
@@ -136,18 +135,19 @@ def test_servo_sim_converges_like_run_experiment(taught: Path, tmp_path: Path) -
     assert r["final_position_error_m"] < 1e-3
     assert np.degrees(r["final_rotation_error_rad"]) < 0.1
     assert s["drive"] == "torque" and s["start_q"] == pytest.approx(INITIAL_Q["pose1"].tolist())
-    ref = run_experiment(load_scenario().with_initial(["pose1"])).runs[0]
-    assert ref.converged and r["steps"] == ref.steps
-    assert abs(r["final_position_error_m"] - ref.last("position_error")) < 1e-9
-    assert abs(r["final_rotation_error_rad"] - ref.last("rotation_error")) < 1e-9
-    with np.load(out / "trajectories.npz") as traj:
+    ref = next(run for run in summary_of(paper_run)["runs"] if run["name"] == "pose1")  # geoservo run
+    assert ref["converged"] and r["steps"] == ref["steps"]
+    assert abs(r["final_position_error_m"] - ref["final_position_error_m"]) < 1e-9
+    assert abs(r["final_rotation_error_rad"] - ref["final_rotation_error_rad"]) < 1e-9
+    with np.load(out / "trajectories.npz") as traj, np.load(paper_run / "trajectories.npz") as ref_traj:
         assert traj["target_depth"].shape == (480, 640)
-        np.testing.assert_allclose(traj["servo_q"][-1], ref.rows["q"][-1], atol=1e-9)
+        np.testing.assert_allclose(traj["servo_q"][-1], ref_traj["pose1_q"][-1], atol=1e-9)
 
 
 # ----- 3. replay of the real reference frames -------------------------------------
 
 
+@pytest.mark.slow
 def test_servo_replays_the_reference_frames(reference_dir: Path, tmp_path: Path) -> None:
     frames = ",".join(str(reference_dir / f"initial_pose_{i}.npz") for i in range(1, 5))
     out = tmp_path / "out"
@@ -155,8 +155,10 @@ def test_servo_replays_the_reference_frames(reference_dir: Path, tmp_path: Path)
         "servo", "--arm", "sim", "--camera", f"replay:{frames}",
         "--target", reference_dir / "target_square_hole.npz", "--max-time", "2", "--out", out, "-q",
     )  # fmt: skip
-    assert rc in (0, 1)
     s = summary_of(out)
+    # the replayed frames do not follow the arm; the pose law cannot reach the taught
+    # pose from initial_pose_1's joints in 2 s: exit 1 (not converged), no error
+    assert rc == 1 and not s["converged"] and not s["runs"][0]["converged"]
     assert s["error"] is None and not s["interrupted"]
     with np.load(reference_dir / "initial_pose_1.npz") as first:
         assert s["start_q"] == pytest.approx(first["q_vals"].ravel().tolist())
@@ -166,6 +168,8 @@ def test_servo_replays_the_reference_frames(reference_dir: Path, tmp_path: Path)
         assert traj["target_depth"].shape == (480, 640)
         assert traj["servo_depth"].shape[1:] == (480, 640)
         assert np.all(traj["target_depth"] >= 0)
+        err = traj["servo_position_error"]
+        assert err[-1] < 0.2 * err[0]  # the pose law drove the simulated arm towards the target
     figures = list((out / "figures").glob("*.png"))
     assert figures
 
@@ -307,11 +311,15 @@ def test_servo_carries_the_image_modes(taught: Path, tmp_path: Path) -> None:
         "--no-figures",
         "-q",
     )
-    assert code in (0, 1)
+    # 0.5 s (16 frames) from pose1, ~19 cm from the target: not converged, exit 1
+    assert code == 1 and not summary_of(tmp_path)["converged"]
     traj = np.load(tmp_path / "trajectories.npz")
     for key in ("u_DC", "ot_ms", "ot_iterations", "ot_marginal_error", "image_error"):
         assert f"servo_{key}" in traj.files
+        assert traj[f"servo_{key}"].shape[0] == traj["servo_t"].shape[0] == 16
     assert traj["servo_ot_ms"].max() > 0
+    err = traj["servo_position_error"]
+    assert err[-1] < err[0]  # hybrid starts in the pose law: it moved towards the target
 
 
 def test_missing_xarm_extra(taught: Path, tmp_path: Path, capsys: Any, monkeypatch: Any) -> None:

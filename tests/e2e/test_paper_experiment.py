@@ -8,19 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geoservo.cli import main
 from geoservo.experiment import run_experiment
 from geoservo.scenario import load_scenario
 
 POSES = ["pose1", "pose2", "pose3", "pose4"]
 
 
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
-def torque_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("paper")
-    code = main(["run", "--out", str(out), "-q"])
-    assert code == 0
-    return out
+def torque_run(paper_run: Path) -> Path:
+    """``geoservo run`` of the paper's scenario (the session's shared run, conftest)."""
+    return paper_run
 
 
 def test_torque_drive_converges_from_all_four_poses(torque_run: Path) -> None:
