@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geoservo.camera_model import CameraIntrinsics
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, warp_depth
 from geoservo.lie import SE3, SO3
+from geoservo.transport.contraction import as_z16
 from geoservo.transport.image_error import (
     ImageError,
     ImageTermSettings,
@@ -247,16 +248,22 @@ def test_real_frames_go_through_the_pipeline(reference_dir: Path) -> None:
     raw1 = np.load(reference_dir / "initial_pose_1.npz")["depth_image"]
     with pytest.raises(EmptyMeasureError):
         estimate_image_error(raw1, REAL_INTR, auto_target, auto)
-    # ... and with the whole valid range as the band every frame gives a finite F
-    # (at 30 x 40: the whole-image problems are slow at full working resolution)
+    # ... and with the whole valid range as the band each frame is servoable: the frame
+    # against itself seen by a camera turned 2 deg (about x, about y: a pure rotation, so
+    # the warp needs no depth beyond the frame's), at 30 x 40. These scenes are 1.5-4 m
+    # away, where a turn moves the image by ~7 pixels but a 1 cm shift by < 2: the check
+    # is on the rotation (the translation is not observable at this range and cell size).
     whole = ImageTermSettings(measure=MeasureSettings(roi_band=(0.1, 4.0), resolution=(30, 40)))
-    target = prepare_target(tgt_raw, REAL_INTR, whole)
-    prev = None
+    removed_rot = []
     for i in range(1, 5):
         raw = np.load(reference_dir / f"initial_pose_{i}.npz")["depth_image"]
-        err = estimate_image_error(raw, REAL_INTR, target, whole)
-        assert np.all(np.isfinite(err.F.matrix)), i
-        assert np.isfinite(err.cost) and err.source_mass > 0
+        target = prepare_target(raw, REAL_INTR, whole)
+        for delta in (_motion([0, 0, 0], [2, 0, 0]), _motion([0, 0, 0], [0, -2, 0])):
+            moved = as_z16(warp_depth(depth_to_metres(raw), REAL_INTR, delta.matrix))
+            err = estimate_image_error(moved, REAL_INTR, target, whole)
+            assert err.converged and np.isfinite(err.cost) and err.source_mass > 0, i
+            left = SO3((delta @ err.F.inverse()).rotation).angle()
+            removed_rot.append(100.0 * (1.0 - left / SO3(delta.rotation).angle()))
         # invalid pixels never enter: a cell has mass only if enough of its pixels are
         # valid readings (not 0, not 65535, within range)
         meas = depth_measure(raw, REAL_INTR, whole.measure, target.band)
@@ -264,8 +271,9 @@ def test_real_frames_go_through_the_pipeline(reference_dir: Path) -> None:
         frac = ok.reshape(30, 16, 40, 16).mean(axis=(1, 3))
         assert np.all(meas.mass[frac < whole.measure.min_valid_fraction] == 0), i
         assert np.all(meas.mass[frac == 0] == 0), i
-        prev = err
-    assert prev is not None
+    # measured: >= 87 % on frames 1-3, 74 % on frame 4 (the farthest, least textured)
+    assert min(removed_rot) >= 60.0, removed_rot
+    assert sorted(removed_rot)[2] >= 85.0, removed_rot  # all but frame 4's two
 
 
 def test_settings_are_frozen_and_checked() -> None:
