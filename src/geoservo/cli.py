@@ -1,4 +1,10 @@
-"""The ``geoservo`` command line: ``run`` (the paper's experiment) and ``bench``."""
+"""The ``geoservo`` command line.
+
+``run`` (a scenario in simulation, by default the paper's experiment) and ``bench`` live
+here; ``teach`` and ``servo`` (the hardware edge, and the simulator through the same loop)
+in :mod:`geoservo.cli_live`; ``transport`` (the OT between two depth files) in
+:mod:`geoservo.cli_transport`.
+"""
 
 from __future__ import annotations
 

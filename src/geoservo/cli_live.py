@@ -331,7 +331,7 @@ def register(subparsers: Any) -> None:
         "--mode",
         choices=MODES,
         default="pose",
-        help="controller mode; only pose is available (hybrid/image need the image term)",
+        help="controller mode: pose (u_ES + u_DI), hybrid (+ u_DC), image (no taught pose)",
     )
     s.add_argument(
         "--drive",

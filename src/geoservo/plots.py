@@ -18,7 +18,8 @@ Keys, for each run name ``N`` (for instance ``"pose1"``):
 - ``N_geodesic``, ``N_delta_p``, ``N_delta_R`` (T,) the paper's distance ``d`` and its
   two parts (paper Appendix B; dimensionless, as the paper reports them)
 - ``N_kinetic`` (T,) kinetic energy, J
-- ``N_loop_ms`` (T,) wall time of one servo step, ms
+- ``N_loop_ms`` (T,) wall time of one camera frame of the loop (read or render the depth
+  frame, compute the command), ms
 - ``N_depth`` (K, H, W) depth frames, m (0 = invalid), at times ``N_depth_t`` (K,) s and
   step indices ``N_depth_step`` (K,)
 - optional: ``N_position_error`` (T) m, ``N_rotation_error`` (T) rad, ``N_u_DC`` (T, 6),
@@ -653,7 +654,7 @@ def plot_loop_time(traj: Trajectories, out_dir: Path) -> Path:
         ax_h.axvline(med, color=c, ls="--", lw=1.2)
     ax_s.set_xlabel("step")
     ax_s.set_ylabel("loop time (ms)")
-    ax_s.set_title("loop time per step (dashed: median)")
+    ax_s.set_title("loop time per camera frame (dashed: median)")
     ax_s.grid(True, alpha=0.3)
     ax_s.legend(fontsize="small")
     ax_h.set_xlabel("loop time (ms)")
