@@ -1,4 +1,4 @@
-"""Figures from trajectories (SPEC section 5, "Outputs the paper shows")."""
+"""Figures from trajectories (docs/equations.md section 5, "Outputs the paper shows")."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ camera-frame points: the camera must move by ``F^-1`` to see TARGET again.
 File layout (that of the reference frames and of ``geoservo teach``): ``depth_image``
 (uint16 z16 millimetres, 0 / 65535 invalid) or ``depth_m`` (float metres); optional ``pose``,
 ``q_vals``; optional intrinsics ``fx fy cx cy width height`` (default: the RealSense-like
-pinhole of SPEC section 5, fx = fy = 385, principal point at the image centre), optional
+pinhole of docs/equations.md section 5, fx = fy = 385, principal point at the image centre), optional
 ``min_range max_range depth_scale``, and ``T_flange_cam`` (then the flange-frame correction
 is printed too).
 

@@ -1,6 +1,6 @@
 """Algorithm 1, the servo loop, written once against the hardware interfaces.
 
-Two clocks (SPEC 4b): the pose law runs on joint state at the servo rate;
+Two clocks (docs/equations.md section 4): the pose law runs on joint state at the servo rate;
 depth frames (and, with the image term, the OT update) come at the camera
 rate. On each camera frame the loop records one row of the trajectory; the
 loop time of a row is the wall time of reading the depth frame, updating the

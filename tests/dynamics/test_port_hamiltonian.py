@@ -89,7 +89,10 @@ def _free_motion_drift(arm: ArmModel, timestep: float, duration: float = 2.0) ->
 
 
 def test_proposition_1_free_motion_conserves_energy(arm: ArmModel) -> None:
-    """|H(t) - H(0)| / max kinetic energy < 1e-6 over 2 s at 1 ms (SPEC row eq. pH-manip)."""
+    """|H(t) - H(0)| / max kinetic energy < 1e-6 over 2 s at 1 ms.
+
+    docs/equations.md section 3, eq. (pH-manip).
+    """
     drift = _free_motion_drift(arm, 0.001)
     assert drift < 1e-6
 

@@ -49,7 +49,7 @@ def test_default_trust_region_is_one_home() -> None:
 
 def test_one_solve_contracts_out_to_the_trust_radius(scene: Scene) -> None:
     """At the edge of the default trust region (both limits at once), every direction:
-    one solve removes >= 70 % of the translation and of the rotation (the SPEC's bar)."""
+    one solve removes >= 70 % of the translation and of the rotation (docs/equations.md section 3)."""
     s = ImageServoSettings()
     settings, target = scene.prepared("grid")
     for d_t, d_w in DIRECTIONS:
@@ -64,7 +64,8 @@ def test_one_solve_contracts_out_to_the_trust_radius(scene: Scene) -> None:
 def test_real_frame_contracts_in_every_direction_inside_the_trust_region(reference_dir: Path) -> None:
     """The real target frame (the twin's source) moved by known motions (warp harness) at
     fractions of the trust radius up to its edge: every solve contracts (measured worst
-    40 % / 43 % removed at 3-4 cm; the 70 % bar of the SPEC holds there only at 2 cm, 3 deg)."""
+    40 % / 43 % removed at 3-4 cm; the 70 % bar of docs/equations.md section 3 holds there
+    only at 2 cm, 3 deg)."""
     s = ImageServoSettings()
     taught = np.load(reference_dir / "target_square_hole.npz")["depth_image"]
     worst = 100.0

@@ -79,7 +79,7 @@ def test_first_q_and_pose() -> None:
     assert q.shape == (6,) and pose.shape == (4, 4)
     np.testing.assert_allclose(q, data["q_vals"].reshape(-1))
     np.testing.assert_allclose(pose, data["pose"])
-    # the target q of SPEC section 5
+    # the target q of docs/equations.md section 5
     np.testing.assert_allclose(
         q, [2.097886, 0.724312, -0.839503, 2.169444, 1.516691, -3.031637], atol=1e-5
     )

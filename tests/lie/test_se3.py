@@ -1,4 +1,4 @@
-"""Group axioms and exp/log round trips for SO(3) and SE(3) (SPEC row eq. (se3))."""
+"""Group axioms and exp/log round trips for SO(3) and SE(3) (docs/equations.md section 3, eq. (se3))."""
 
 from __future__ import annotations
 

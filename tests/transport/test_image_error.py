@@ -1,6 +1,6 @@
 """The image error F on the simulator (contraction), on the real reference frames, and edges.
 
-Contraction (SPEC.md, "transport map T*"): teach at TARGET_Q, then for known rigid camera
+Contraction (docs/equations.md section 3, "transport map T*"): teach at TARGET_Q, then for known rigid camera
 motions Delta (up to 2 cm and 3 deg, several directions) render what the moved camera sees,
 estimate F and check that applying the correction removes >= 70 % of the translation and of
 the rotation error in one solve, for each measure kind. A camera motion Delta (camera frame)

@@ -1,5 +1,5 @@
 <?xml version="1.0"?>
-<!-- UFactory xArm6, kinematics and link inertials as published (geoservo SPEC section 6).
+<!-- UFactory xArm6, kinematics and link inertials as published (geoservo docs/equations.md section 6).
      Visual and collision shapes are simple primitives. Frame "link6" is the flange.
      The tool load (0.028 kg) is a fixed link at the flange. Joint armature (reflected rotor
      inertia) is not part of URDF: geoservo adds it to both the MuJoCo plant and the pinocchio

@@ -1,6 +1,6 @@
 """The servo law as a pure step: state and measurement in, command out.
 
-Modes (SPEC section 4): ``pose`` applies ``u_ES + u_DI``; the image term
+Modes (docs/equations.md section 4): ``pose`` applies ``u_ES + u_DI``; the image term
 ``u_DC`` (``hybrid``, ``image``) is added by the caller as ``extra_wrench``.
 
 Drives:

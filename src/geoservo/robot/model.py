@@ -24,7 +24,7 @@ from geoservo.lie import SE3
 FloatArray = NDArray[np.float64]
 
 #: Reflected rotor inertia per joint (kg m^2). Not published by UFactory: chosen
-#: of the order the geared xArm joints have (SPEC 4b, 0.05-0.2 kg m^2).
+#: of the order the geared xArm joints have (docs/equations.md section 4: 0.05-0.2 kg m^2).
 DEFAULT_ARMATURE: tuple[float, ...] = (0.15, 0.15, 0.1, 0.05, 0.05, 0.05)
 
 

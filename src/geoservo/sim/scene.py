@@ -90,7 +90,7 @@ class CameraMount:
 
 @dataclass(frozen=True)
 class SceneSettings:
-    """The square-hole feature (SPEC section 5).
+    """The square-hole feature (docs/equations.md section 5).
 
     Attributes:
         plate_size: side of the square plate (m).

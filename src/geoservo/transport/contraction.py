@@ -1,6 +1,6 @@
 """Known camera motions applied to a depth frame, and how much of each one ``F`` removes.
 
-The harness behind the one-solve contraction checks (SPEC "transport map T*": applying
+The harness behind the one-solve contraction checks (docs/equations.md section 3, "transport map T*": applying
 ``F`` removes at least 70 % of a known motion's translation and rotation): a taught depth
 frame is warped by a known camera motion ``Delta`` (:func:`geoservo.camera_model.warp_depth`),
 the image error ``F`` of the warped frame against the taught one is estimated, and the

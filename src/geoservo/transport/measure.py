@@ -1,4 +1,4 @@
-"""Depth images as discrete measures (paper eq. (dirac-measures); SPEC.md, same row).
+"""Depth images as discrete measures (paper eq. (dirac-measures); docs/equations.md sections 2-3).
 
 A depth image ``z(u, v)`` becomes a sum of Diracs ``mu = sum_i m_i delta_{x_i}``:
 
@@ -21,7 +21,7 @@ Invalid pixels carry no mass, ever: 0 (no reading), NaN / inf, RealSense z16 655
 (saturated), depths outside the camera's ``[min_range, max_range]``, pixels outside the
 region-of-interest depth band or outside ``roi_mask``.
 
-Region of interest (SPEC.md: whole-image OT is biased by the surfaces cut by the image
+Region of interest (docs/equations.md section 3: whole-image OT is biased by the surfaces cut by the image
 border, whose visible part changes as the camera moves). The band is taken from the TAUGHT
 target depth (:func:`auto_roi_band`) and applied to every current frame: the nearest
 dominant surface of the target (the plate) is found on a 1 cm depth histogram as the first

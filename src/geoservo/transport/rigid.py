@@ -16,7 +16,7 @@ parameters between two point patterns", IEEE TPAMI 13(4), eqs. (38)-(42) with sc
 
 In the image term the pairs are the current camera-frame points and their barycentric
 images under the optimal transport plan, the weights the plan's row masses, so ``F`` is the
-rigid motion that best realises the transport map ``T*`` (SPEC.md, "transport map T*").
+rigid motion that best realises the transport map ``T*`` (docs/equations.md section 3, "transport map T*").
 """
 
 from __future__ import annotations
