@@ -337,6 +337,7 @@ def test_camera_frames_stale(taught: Path, tmp_path: Path, capsys: Any) -> None:
 # ----- limits --------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_workspace_box_is_never_left(taught: Path, tmp_path: Path) -> None:
     """The target (flange at z = 39 mm) is below a box floor at z = 0.32 m: the arm holds above it."""
     rig = Rig()
@@ -356,6 +357,7 @@ def test_workspace_box_is_never_left(taught: Path, tmp_path: Path) -> None:
     assert T[-1, 2, 3] < 0.332, "it did move down towards the floor"
 
 
+@pytest.mark.slow
 def test_joint_limit_approached_slows_before_c23(tmp_path: Path) -> None:
     """A target 0.022 rad inside joint 3's limit: the arm stops 0.05 rad short; C23 is never raised."""
     q_target = INITIAL_Q["pose1"].copy()

@@ -87,7 +87,7 @@ def test_matches_pot_larger_clouds(n: int, m: int, eps: float, tau: float) -> No
     assert res.linear_cost == pytest.approx(float(log["cost"]), rel=1e-7)
 
 
-@pytest.mark.parametrize("tau", [0.05, 0.5])
+@pytest.mark.parametrize("tau", [0.05, pytest.param(0.5, marks=pytest.mark.slow)])
 def test_small_epsilon_against_naive_log_domain(tau: float) -> None:
     # Depth-like clouds in metres; eps = 1e-3 against costs up to ~0.3: the Gibbs kernel
     # spans exp(-300), and mass moves ~1 cm (cost 1e-4 = eps/10).

@@ -68,7 +68,14 @@ def test_matches_pot_on_random_grids(H: int, W: int, eps: float, tau: float, see
     np.testing.assert_allclose(res.g.ravel() / eps, log["logv"], rtol=0, atol=1e-7)
 
 
-@pytest.mark.parametrize(("eps", "tau", "seed"), [(0.05, 1.0, 0), (0.2, 0.3, 1), (0.5, 10.0, 2)])
+@pytest.mark.parametrize(
+    ("eps", "tau", "seed"),
+    [
+        pytest.param(0.05, 1.0, 0, marks=pytest.mark.slow),
+        (0.2, 0.3, 1),
+        pytest.param(0.5, 10.0, 2, marks=pytest.mark.slow),
+    ],
+)
 def test_matches_pot_40x40(eps: float, tau: float, seed: int) -> None:
     rng = np.random.default_rng(seed)
     A, B = _hist(rng, (40, 40)), _hist(rng, (40, 40))
