@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from geoservo._types import FloatArray
 
 #: RealSense z16 value for a saturated / unreadable pixel.
 Z16_SATURATED = 65535

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.control.servo_law import ServoLaw
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmModel, forward_kinematics
@@ -29,7 +30,6 @@ if TYPE_CHECKING:
     from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 @dataclass

@@ -51,8 +51,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
 from geoservo.control.passivity import geometric_error, shaped_potential
@@ -68,7 +68,6 @@ from geoservo.transport.image_error import (
 from geoservo.transport.measure import EmptyMeasureError
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 OT_UPDATES = ("every_frame", "init")
 

@@ -71,6 +71,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
 from geoservo.experiment import build_image_term, build_law, loop_settings, place_feature
 from geoservo.hardware.errors import RecordingError
@@ -85,7 +86,6 @@ from geoservo.scenario import MODES, Scenario, ScenarioError, load_scenario
 from geoservo.servo import Pacer, RealTimePacer, RunLog, run_servo
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 ArmKind = Literal["sim", "xarm"]
 CameraKind = Literal["sim", "realsense", "replay"]

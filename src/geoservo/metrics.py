@@ -21,11 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

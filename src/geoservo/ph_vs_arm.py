@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.gains import Gains
 from geoservo.control.passivity import geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.ph_ode import (
@@ -41,8 +41,6 @@ from geoservo.dynamics.ph_ode import (
 from geoservo.dynamics.port_hamiltonian import PortHamiltonianState, gyroscopic_matrix
 from geoservo.lie import SE3, SO3
 from geoservo.robot.model import ArmModel, compute_terms, forward_kinematics
-
-FloatArray = NDArray[np.float64]
 
 
 def pose_law(target: SE3, gains: Gains) -> WrenchLaw:

@@ -58,7 +58,7 @@ __all__ = [
     "write_all_figures",
 ]
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 Trajectories = Mapping[str, Any]
 
@@ -120,11 +120,11 @@ def _series(
     if t is None or y is None:
         if warn:
             missing = [k for k, v in ((f"{name}_t", t), (f"{name}_{key}", y)) if v is None]
-            logger.warning("%s: run %r skipped, missing %s", what, name, ", ".join(missing))
+            log.warning("%s: run %r skipped, missing %s", what, name, ", ".join(missing))
         return None
     n = min(len(t), len(y))
     if warn and (n != len(t) or n != len(y)):
-        logger.warning(
+        log.warning(
             "%s: run %r has %d times but %d samples of %r; using the first %d",
             what,
             name,
@@ -143,7 +143,7 @@ def _save(fig: Figure, path: Path) -> Path:
         fig.savefig(path, dpi=DPI, pil_kwargs=_PNG_KWARGS)
     finally:
         plt.close(fig)
-    logger.info("wrote %s", path)
+    log.info("wrote %s", path)
     return path
 
 
@@ -219,7 +219,7 @@ def _input_without_gravity(
     t, u = s
     if u.ndim != 2 or u.shape[1] != 6:
         if warn:
-            logger.warning("Fig. 5 u: run %r has u of shape %s, not (T, 6)", name, u.shape)
+            log.warning("Fig. 5 u: run %r has u of shape %s, not (T, 6)", name, u.shape)
         return None
     g = _get(traj, f"{name}_u_gravity")
     if g is None or np.shape(g) != np.shape(u):
@@ -333,7 +333,7 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
             written.append(_save(fig, out_dir / panel.file))
         else:
             plt.close(fig)
-            logger.warning("Fig. 5 %s: no run has the data, %s not written", panel.tag, panel.file)
+            log.warning("Fig. 5 %s: no run has the data, %s not written", panel.tag, panel.file)
 
     # All panels together: a b c / d-force d-torque e.
     fig = plt.figure(figsize=(15.0, 8.0))
@@ -365,7 +365,7 @@ def plot_fig5(traj: Trajectories, out_dir: Path) -> list[Path]:
         written.append(_save(fig, out_dir / "fig5_all.png"))
     else:
         plt.close(fig)
-        logger.warning("Fig. 5: no panel has data, fig5_all.png not written")
+        log.warning("Fig. 5: no panel has data, fig5_all.png not written")
 
     if any(f"{n}_position_error" in traj or f"{n}_rotation_error" in traj for n in names):
         written.append(plot_errors(traj, out_dir))
@@ -547,7 +547,7 @@ def plot_fig4(traj: Trajectories, name: str, out_dir: Path) -> Path:
         fig.savefig(path, dpi=DPI, pil_kwargs=_PNG_KWARGS, bbox_inches="tight")
     finally:
         plt.close(fig)
-    logger.info("wrote %s", path)
+    log.info("wrote %s", path)
     return path
 
 
@@ -632,7 +632,7 @@ def plot_loop_time(traj: Trajectories, out_dir: Path) -> Path:
     for name in names:
         y = _get(traj, f"{name}_loop_ms")
         if y is None:
-            logger.warning("loop time: run %r skipped, missing %s_loop_ms", name, name)
+            log.warning("loop time: run %r skipped, missing %s_loop_ms", name, name)
             continue
         y = np.asarray(y, dtype=float)
         y = y[np.isfinite(y)]
@@ -686,7 +686,7 @@ def write_all_figures(traj: Trajectories, out_dir: Path) -> list[Path]:
         try:
             result = fn()
         except MissingDataError as exc:
-            logger.warning("%s; skipped", exc.args[0] if exc.args else f"{what}: missing data")
+            log.warning("%s; skipped", exc.args[0] if exc.args else f"{what}: missing data")
             return
         written.extend(result if isinstance(result, list) else [result])
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import Command, LawState, ServoLaw
 from geoservo.dynamics.port_hamiltonian import hamiltonian
@@ -34,7 +34,6 @@ if TYPE_CHECKING:
     from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 class Pacer(Protocol):

@@ -6,9 +6,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from geoservo._types import FloatArray
 
 
 def _spd(name: str, value: Sequence[float] | FloatArray, n: int) -> FloatArray:

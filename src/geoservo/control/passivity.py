@@ -23,14 +23,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.gains import Gains
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3, unskew
 from geoservo.robot.model import ArmTerms
-
-FloatArray = NDArray[np.float64]
 
 
 def geometric_error(pose: SE3, target: SE3, gains: Gains) -> FloatArray:

@@ -28,8 +28,8 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.gains import Gains
 from geoservo.control.passivity import PoseControl, geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
@@ -37,7 +37,6 @@ from geoservo.lie import SE3
 from geoservo.robot.model import ArmTerms
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 DRIVES = ("torque", "velocity")
 

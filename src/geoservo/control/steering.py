@@ -21,10 +21,10 @@ is ``a = -6 e / h^2 - 4 v / h``.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.linalg import expm
 
-FloatArray = NDArray[np.float64]
+from geoservo._types import FloatArray
 
 
 def transition_and_gramian(A: ArrayLike, B: ArrayLike, h: float) -> tuple[FloatArray, FloatArray]:

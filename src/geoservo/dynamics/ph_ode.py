@@ -28,8 +28,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.dynamics.port_hamiltonian import (
     PortHamiltonianState,
     flatten_state,
@@ -37,8 +38,6 @@ from geoservo.dynamics.port_hamiltonian import (
     unflatten_state,
 )
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 #: The input: ``u(t, state, xi)`` (6,) body wrench (N, N m), ``xi = Mt^-1 p``.
 WrenchLaw = Callable[[float, PortHamiltonianState, FloatArray], FloatArray]

@@ -19,12 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.lie import SE3, skew
 from geoservo.robot.model import ArmModel, ArmTerms, compute_terms, potential_energy
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

@@ -30,8 +30,9 @@ from collections.abc import Callable
 from types import TracebackType
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError
 from geoservo.hardware.interfaces import Arm, DepthFrame, Device, JointState
 from geoservo.hardware.safety import (
@@ -42,9 +43,7 @@ from geoservo.hardware.safety import (
     clip_torque,
 )
 
-FloatArray = NDArray[np.float64]
-
-_LOG = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 
 class GuardedArm(Device):
@@ -85,7 +84,7 @@ class GuardedArm(Device):
         self.arm = arm
         self.config = config if config is not None else SafetyConfig()
         self.dry_run = bool(dry_run)
-        self.log = log if log is not None else _LOG
+        self.log = log if log is not None else logging.getLogger(__name__)
         self._jacobian = jacobian
         self._fk = forward_kinematics
         self._clock = clock

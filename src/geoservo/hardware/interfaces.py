@@ -12,12 +12,8 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Protocol, Self, runtime_checkable
 
-import numpy as np
-from numpy.typing import NDArray
-
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

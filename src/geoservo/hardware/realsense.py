@@ -31,7 +31,7 @@ from geoservo.camera_model import CameraIntrinsics, depth_to_metres
 from geoservo.hardware.errors import NotConnectedError, RealSenseError, require_extra
 from geoservo.hardware.interfaces import DepthFrame, Device
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -227,7 +227,7 @@ class RealSenseCamera(Device):
         self._depth_scale = scale
         self._intrinsics = intrinsics
         self._filters = filters
-        logger.info(
+        log.info(
             "RealSense started (%s): depth scale %g m, fx=%.1f fy=%.1f cx=%.1f cy=%.1f, filters %s",
             what,
             scale,
@@ -281,7 +281,7 @@ class RealSenseCamera(Device):
             try:
                 pipeline.stop()
             except RuntimeError as exc:
-                logger.warning("RealSense pipeline.stop() failed: %s", exc)
+                log.warning("RealSense pipeline.stop() failed: %s", exc)
 
 
 __all__ = ["RealSenseCamera", "RealSenseConfig", "build_filters"]

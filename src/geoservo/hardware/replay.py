@@ -33,11 +33,10 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
 from geoservo.hardware.errors import EndOfRecording, RecordingError
 from geoservo.hardware.interfaces import DepthFrame, Device
-
-FloatArray = NDArray[np.float64]
 
 _INTRINSIC_INT_KEYS = ("width", "height")
 _INTRINSIC_FLOAT_KEYS = ("fx", "fy", "cx", "cy", "min_range", "max_range")

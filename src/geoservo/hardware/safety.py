@@ -30,11 +30,10 @@ from math import pi
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.hardware.errors import UnsafeCommandError, WatchdogTripped
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

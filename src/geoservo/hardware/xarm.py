@@ -48,16 +48,15 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.hardware.errors import UnsafeCommandError, XArmError, require_extra
 from geoservo.hardware.interfaces import Device, JointState
 from geoservo.hardware.safety import SafetyConfig, check_finite
 from geoservo.lie import SE3
 
-FloatArray = NDArray[np.float64]
-
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 #: SDK mode number of Cartesian velocity control.
 MODE_CARTESIAN_VELOCITY = 5
@@ -466,9 +465,9 @@ class XArmBackend(Device):
                 hint_for(None, err),
                 f"the controller reported error C{err} ({meaning})",
             )
-            logger.error("%s", self._fault)
+            log.error("%s", self._fault)
         elif warn:
-            logger.warning("xArm controller warning %s", warn)
+            log.warning("xArm controller warning %s", warn)
 
     def _on_connect_changed(self, item: Any) -> None:
         connected = bool(item.get("connected", True)) if isinstance(item, dict) else True
@@ -479,7 +478,7 @@ class XArmBackend(Device):
                 hint=_HINTS[-1],
                 detail="the link to the control box was lost (connect_changed callback)",
             )
-            logger.error("%s", self._fault)
+            log.error("%s", self._fault)
 
     def _register_callbacks(self, api: Any) -> None:
         for name, cb in (
@@ -488,7 +487,7 @@ class XArmBackend(Device):
         ):
             register = getattr(api, f"register_{name}_callback", None)
             if register is None:
-                logger.warning("the xArm SDK has no register_%s_callback", name)
+                log.warning("the xArm SDK has no register_%s_callback", name)
                 continue
             register(cb)
             self._callbacks.append((name, cb))
@@ -500,7 +499,7 @@ class XArmBackend(Device):
                 try:
                     release(cb)
                 except Exception:
-                    logger.exception("release_%s_callback failed", name)
+                    log.exception("release_%s_callback failed", name)
         self._callbacks = []
 
     # -- Arm interface ---------------------------------------------------------
@@ -548,10 +547,10 @@ class XArmBackend(Device):
             try:
                 api.disconnect()
             except Exception:
-                logger.exception("xArm disconnect after a failed connect also failed")
+                log.exception("xArm disconnect after a failed connect also failed")
             raise
         self._ready = not cfg.dry_run
-        logger.info(
+        log.info(
             "xArm %s connected (firmware %s)%s",
             cfg.ip,
             _version_text(self.firmware) if self.firmware else "?",
@@ -613,21 +612,21 @@ class XArmBackend(Device):
                     + (" (a dry run never clears)" if self.config.dry_run else ""),
                     detail=f"the arm reports {what}; refusing to start",
                 )
-            logger.warning("clearing controller error %s / warning %s (--clear-errors)", err, warn)
+            log.warning("clearing controller error %s / warning %s (--clear-errors)", err, warn)
             self._call("clean_warn()", api.clean_warn)
             self._call("clean_error()", api.clean_error)
 
     def _read_tcp_offset(self, api: Any) -> None:
         offset = getattr(api, "tcp_offset", None)
         if self.safety.tcp_offset is not None and self.config.dry_run:
-            logger.info("dry run: would write the TCP offset %s (m, rad)", self.safety.tcp_offset)
+            log.info("dry run: would write the TCP offset %s (m, rad)", self.safety.tcp_offset)
         if self.safety.tcp_offset is not None and not self.config.dry_run:
             off = self.safety.tcp_offset
             self.T_flange_tcp = SE3.from_xyz_rpy(off[:3], off[3:]).matrix
         elif offset is not None and len(offset) >= 6:
             self.T_flange_tcp = pose_from_sdk(offset)
             if not np.allclose(self.T_flange_tcp, np.eye(4)):
-                logger.info("keeping the controller's TCP offset %s (mm, rad)", list(offset)[:6])
+                log.info("keeping the controller's TCP offset %s (mm, rad)", list(offset)[:6])
 
     def _prepare(self, api: Any) -> None:
         cfg, sc = self.config, self.safety
@@ -710,7 +709,7 @@ class XArmBackend(Device):
         self._write_reduced(api, want, "reduced mode")
         back = ReducedState.from_sdk(self._call("get_reduced_states", api.get_reduced_states, is_radian=True))
         self.reduced_state = back
-        logger.info(
+        log.info(
             "controller reduced mode: on=%s, TCP <= %.1f mm/s, joints <= %.4f rad/s, boundary %s mm, "
             "fence=%s (previous: on=%s, %.1f mm/s)",
             back.on,
@@ -734,21 +733,21 @@ class XArmBackend(Device):
         if prev is not None:
             try:
                 self._write_reduced(api, prev, "restore")
-                logger.info("controller reduced mode restored (on=%s, %.1f mm/s)", prev.on, prev.tcp_speed)
+                log.info("controller reduced mode restored (on=%s, %.1f mm/s)", prev.on, prev.tcp_speed)
             except XArmError as exc:
-                logger.error("restoring the controller's reduced mode failed: %s", exc)
+                log.error("restoring the controller's reduced mode failed: %s", exc)
         cs, self._previous_collision_sensitivity = self._previous_collision_sensitivity, None
         if cs is not None:
             try:
                 self._call("restore: set_collision_sensitivity", api.set_collision_sensitivity, cs)
             except XArmError as exc:
-                logger.error("restoring the collision sensitivity failed: %s", exc)
+                log.error("restoring the collision sensitivity failed: %s", exc)
         sc, self._previous_self_collision = self._previous_self_collision, None
         if sc is not None:
             try:
                 self._call("restore: set_self_collision_detection", api.set_self_collision_detection, sc)
             except XArmError as exc:
-                logger.error("restoring the self-collision detection failed: %s", exc)
+                log.error("restoring the self-collision detection failed: %s", exc)
 
     def read_joint_state(self) -> JointState:
         """Latest joint angles (rad) and velocities (rad/s) of the 6 joints.
@@ -830,7 +829,7 @@ class XArmBackend(Device):
             self.stop()
             raise
         if self.config.dry_run:
-            logger.debug("dry run: not sending %s", np.round(x, 6).tolist())
+            log.debug("dry run: not sending %s", np.round(x, 6).tolist())
             return
         self._raise_fault()
         if not np.allclose(self.T_flange_tcp, np.eye(4)):
@@ -845,16 +844,16 @@ class XArmBackend(Device):
         self._estopped = True
         try:
             _run_with_timeout(api.emergency_stop, self.safety.call_timeout_s)
-            logger.warning("xArm emergency_stop() issued")
+            log.warning("xArm emergency_stop() issued")
         except _CallTimeoutError:
-            logger.error(
+            log.error(
                 "emergency_stop() did not return within %.3g s; the controller stops the arm "
                 "%.2f s after the last command (duration)",
                 self.safety.call_timeout_s,
                 self.safety.command_duration_s,
             )
         except Exception:
-            logger.exception("emergency_stop() raised")
+            log.exception("emergency_stop() raised")
 
     def stop(self) -> None:
         """Bring the arm to rest: zero velocity; if that fails, ``emergency_stop()`` and raise.
@@ -884,7 +883,7 @@ class XArmBackend(Device):
         try:
             self._send_speeds([0.0] * 6, "vc_set_cartesian_velocity(zero)")
         except XArmError as first:
-            logger.error("zero-velocity command failed (%s); issuing emergency_stop()", first)
+            log.error("zero-velocity command failed (%s); issuing emergency_stop()", first)
             self.emergency_stop()
             if first.error_code:  # a controller error: the controller has stopped the arm (state 4)
                 return
@@ -908,7 +907,7 @@ class XArmBackend(Device):
         if not self.config.dry_run and self._fault is None:
             self._restore(api)
         elif self._previous_reduced is not None:
-            logger.error(
+            log.error(
                 "the controller's reduced mode was not restored (%s); previous settings: %s",
                 self._fault,
                 self._previous_reduced,
@@ -919,17 +918,17 @@ class XArmBackend(Device):
         try:
             ret = _run_with_timeout(api.disconnect, self.safety.call_timeout_s)
         except _CallTimeoutError:
-            logger.error("xArm disconnect() did not return within %.3g s", self.safety.call_timeout_s)
+            log.error("xArm disconnect() did not return within %.3g s", self.safety.call_timeout_s)
         except Exception as exc:
-            logger.exception("xArm disconnect raised")
+            log.exception("xArm disconnect raised")
             if stop_error is None:
                 stop_error = XArmError("disconnect()", None, detail=str(exc))
         else:
             if ret not in (None, 0):
-                logger.warning("xArm disconnect returned %r", ret)
+                log.warning("xArm disconnect returned %r", ret)
         if stop_error is not None:
             raise stop_error
-        logger.info("xArm %s disconnected", self.config.ip)
+        log.info("xArm %s disconnected", self.config.ip)
 
     def __exit__(
         self,
@@ -942,7 +941,7 @@ class XArmBackend(Device):
         except BaseException:
             if exc is None:
                 raise
-            logger.exception("xArm stop/disconnect failed while handling %r", exc)
+            log.exception("xArm stop/disconnect failed while handling %r", exc)
 
 
 __all__ = [

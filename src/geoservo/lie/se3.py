@@ -18,8 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.lie.so3 import (
     SO3,
     left_jacobian,
@@ -28,8 +29,6 @@ from geoservo.lie.so3 import (
     skew,
     unskew,
 )
-
-FloatArray = NDArray[np.float64]
 
 
 def hat(xi: ArrayLike) -> FloatArray:

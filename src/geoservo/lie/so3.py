@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+from geoservo._types import FloatArray
 
 
 def small_angle_threshold(dtype: np.dtype | type = np.float64) -> float:

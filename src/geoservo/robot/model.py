@@ -17,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 #: Reflected rotor inertia per joint (kg m^2). Not published by UFactory: chosen
 #: of the order the geared xArm joints have (docs/equations.md section 4: 0.05-0.2 kg m^2).

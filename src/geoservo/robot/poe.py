@@ -14,11 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 
 def _attr(element: ET.Element, child: str, key: str, default: str) -> str:

@@ -18,8 +18,9 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.hardware.interfaces import DepthFrame, Device, JointState
 from geoservo.lie import SE3
@@ -35,7 +36,6 @@ from geoservo.sim.scene import (
 )
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 class Simulator:

@@ -35,10 +35,9 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics, valid_mask
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 #: The mesh grid spans at most this many blocks across the image (160 for a 640-wide frame).
 MAX_COLUMNS = 160

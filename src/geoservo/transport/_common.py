@@ -60,9 +60,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-FloatArray = NDArray[np.float64]
+from geoservo._types import FloatArray
 
-_log = logging.getLogger("geoservo.transport")
+log = logging.getLogger(__name__)
 
 #: how much epsilon shrinks from one annealing stage to the next on a cold start
 EPS_SCALING_FACTOR = 0.35
@@ -375,10 +375,10 @@ def fixed_point_loop(
             err_fallback = err
             extrapolated = mixer.count > 0
             g = mixer.step(g.ravel(), r.ravel()).reshape(shape_g)
-            if _log.isEnabledFor(logging.DEBUG - 1):
-                _log.log(logging.DEBUG - 1, "k=%d err=%.3g lam=%.3g", k, err, lam)
-        if _log.isEnabledFor(logging.DEBUG):
-            _log.debug(
+            if log.isEnabledFor(logging.DEBUG - 1):
+                log.log(logging.DEBUG - 1, "k=%d err=%.3g lam=%.3g", k, err, lam)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug(
                 "stage eps=%.4g float32=%s: %d iterations, %d rejected, marginal error %.3g",
                 eps,
                 stage.float32,

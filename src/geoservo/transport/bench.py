@@ -27,12 +27,10 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.transport.cloud import sinkhorn, squared_distances
 from geoservo.transport.grid import sinkhorn_grid
-
-FloatArray = NDArray[np.float64]
 
 
 def plate_depth(

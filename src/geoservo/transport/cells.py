@@ -7,11 +7,9 @@ Cells are addressed by fractional ``(row, col)``: cell ``(i, j)`` is centred at 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics, project
-
-FloatArray = NDArray[np.float64]
 
 
 def bilinear(img: FloatArray, r: FloatArray, c: FloatArray) -> FloatArray:

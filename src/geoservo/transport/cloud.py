@@ -55,7 +55,7 @@ from geoservo.transport._common import (
     unbalanced_objective,
 )
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 #: cold starts anneal from this fraction of the largest cost down to epsilon
 EPS_START_FRACTION = 0.1
@@ -386,7 +386,7 @@ def sinkhorn(
         schedule = eps_schedule(eps, tol_v, None, float32_stages=_WARM_FLOAT32)
 
     res = fixed_point_loop(ker.phi, ker.psi, f0, g0, am[sa], bm[sb], schedule, tau_v, max_it)
-    log_nonconvergence(logger, "sinkhorn", res, tol_v)
+    log_nonconvergence(log, "sinkhorn", res, tol_v)
     ker.K = np.empty((0, 0))
 
     kappa = tau_v / (tau_v + eps)

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import back_project_pixels
 from geoservo.transport.cells import bilinear, project_cells, splat
 from geoservo.transport.cloud import sinkhorn
@@ -30,7 +31,6 @@ from geoservo.transport.measure import DepthMeasure
 if TYPE_CHECKING:
     from geoservo.transport.image_error import ImageTermSettings, TargetMeasure
 
-FloatArray = NDArray[np.float64]
 Potentials = tuple[FloatArray, FloatArray]
 
 #: grid entropic regularisation in squared cells: epsilon = GRID_EPSILON_CELLS2 / cols^2

@@ -58,7 +58,7 @@ from geoservo.transport._common import (
     unbalanced_objective,
 )
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 # Subnormal numbers make x86 floating point ~50x slower, and at small epsilon most kernel
 # entries would be subnormal. So every factor entering a kernel product is either 0 or at
@@ -395,7 +395,7 @@ def sinkhorn_grid(
         schedule = eps_schedule(eps, tol_v, None)
 
     res = fixed_point_loop(phi, psi, f0, g0, a, b, schedule, tau_v, max_it)
-    log_nonconvergence(logger, "sinkhorn_grid", res, tol_v)
+    log_nonconvergence(log, "sinkhorn_grid", res, tol_v)
 
     ker = kernel(eps)
     f = res.f.copy()

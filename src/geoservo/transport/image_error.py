@@ -56,6 +56,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics, back_project_pixels
 from geoservo.lie import SE3
 from geoservo.transport.cells import band_fraction, bilinear, inside_fraction, project_cells
@@ -69,8 +70,6 @@ from geoservo.transport.measure import (
     depth_measure,
 )
 from geoservo.transport.rigid import weighted_procrustes
-
-FloatArray = NDArray[np.float64]
 
 log = logging.getLogger(__name__)
 

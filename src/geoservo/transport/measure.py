@@ -48,9 +48,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, valid_mask
 
-FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 log = logging.getLogger(__name__)

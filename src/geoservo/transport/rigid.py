@@ -22,11 +22,9 @@ rigid motion that best realises the transport map ``T*`` (docs/equations.md sect
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 
 def weighted_procrustes(X: ArrayLike, Y: ArrayLike, w: ArrayLike | None = None) -> SE3:
