@@ -15,6 +15,7 @@ from PIL import Image
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+@pytest.mark.slow
 def test_real_frame_contraction_prints_the_table(reference_dir: Path) -> None:
     out = subprocess.run(
         [sys.executable, str(EXAMPLES / "real_frame_contraction.py"), "--reference", str(reference_dir),

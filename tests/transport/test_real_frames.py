@@ -73,6 +73,7 @@ def test_one_solve_contracts_on_the_real_frame_cloud(real: dict[str, np.ndarray]
     _check_kind(real, "cloud", list(MOTIONS))
 
 
+@pytest.mark.slow
 def test_transport_command_json_on_a_realcamera_motion(real: dict[str, np.ndarray], tmp_path: Path) -> None:
     """``geoservo transport TARGET CURRENT --json``: the same F, contracting, machine-readable."""
     name = "z-2 rz-3"
