@@ -51,8 +51,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
 from geoservo.control.passivity import geometric_error, shaped_potential
@@ -68,7 +68,6 @@ from geoservo.transport.image_error import (
 from geoservo.transport.measure import EmptyMeasureError
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 OT_UPDATES = ("every_frame", "init")
 
@@ -86,8 +85,8 @@ class ImageServoSettings:
         target_rate_translation: (m/s) hybrid: the target estimate moves at most this fast.
         target_rate_rotation: (rad/s) the same for rotation.
         trust_translation: (m) largest correction accepted (hybrid) or applied per frame (image).
-            The default 5 cm, 5 deg is where one solve was measured to still remove >= 70 %
-            of a known camera motion in every direction tried on the paper scene (README).
+            The default 5 cm, 5 deg lies inside the one-solve contraction range measured in
+            the README (the trust-region radius table).
         trust_rotation: (rad) the same for rotation.
         image: measure and solver settings.
     """

@@ -1,6 +1,6 @@
 """Algorithm 1, the servo loop, written once against the hardware interfaces.
 
-Two clocks (SPEC 4b): the pose law runs on joint state at the servo rate;
+Two clocks (docs/equations.md section 4): the pose law runs on joint state at the servo rate;
 depth frames (and, with the image term, the OT update) come at the camera
 rate. On each camera frame the loop records one row of the trajectory; the
 loop time of a row is the wall time of reading the depth frame, updating the
@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import Command, LawState, ServoLaw
 from geoservo.dynamics.port_hamiltonian import hamiltonian
@@ -34,7 +34,6 @@ if TYPE_CHECKING:
     from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 
 class Pacer(Protocol):

@@ -1,6 +1,6 @@
 """The servo law as a pure step: state and measurement in, command out.
 
-Modes (SPEC section 4): ``pose`` applies ``u_ES + u_DI``; the image term
+Modes (docs/equations.md section 4): ``pose`` applies ``u_ES + u_DI``; the image term
 ``u_DC`` (``hybrid``, ``image``) is added by the caller as ``extra_wrench``.
 
 Drives:
@@ -34,8 +34,8 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.gains import Gains
 from geoservo.control.integral import (
     IntegralSettings,
@@ -50,7 +50,6 @@ from geoservo.lie import SE3
 from geoservo.robot.model import ArmTerms
 
 log = logging.getLogger(__name__)
-FloatArray = NDArray[np.float64]
 
 DRIVES = ("torque", "velocity")
 

@@ -58,7 +58,7 @@ from geoservo.transport._common import (
     unbalanced_objective,
 )
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 # Subnormal numbers make x86 floating point ~50x slower, and at small epsilon most kernel
 # entries would be subnormal. So every factor entering a kernel product is either 0 or at
@@ -322,8 +322,8 @@ def sinkhorn_grid(
     ``C((i,j),(k,l)) = spacing^2 ((i-k)^2 + (j-l)^2)``, by log-domain separable Sinkhorn
     updates (module docstring), Anderson-accelerated, with epsilon scaling from the squared
     grid diameter on a cold start. Everything is float64: the kernel products are two
-    (H x H)(H x W)(W x W) matrix products, too small for float32 to pay (measured: 33 vs
-    19 us per product at 60 x 80, against ~150 us per sweep in total).
+    (H x H)(H x W)(W x W) matrix products, too small for float32 to pay (README, "Solver
+    precision").
 
     Args:
         A: (H, W) non-negative source masses (zero = no mass), not all zero.
@@ -395,7 +395,7 @@ def sinkhorn_grid(
         schedule = eps_schedule(eps, tol_v, None)
 
     res = fixed_point_loop(phi, psi, f0, g0, a, b, schedule, tau_v, max_it)
-    log_nonconvergence(logger, "sinkhorn_grid", res, tol_v)
+    log_nonconvergence(log, "sinkhorn_grid", res, tol_v)
 
     ker = kernel(eps)
     f = res.f.copy()

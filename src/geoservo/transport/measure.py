@@ -1,4 +1,4 @@
-"""Depth images as discrete measures (paper eq. (dirac-measures); SPEC.md, same row).
+"""Depth images as discrete measures (paper eq. (dirac-measures); docs/equations.md sections 2-3).
 
 A depth image ``z(u, v)`` becomes a sum of Diracs ``mu = sum_i m_i delta_{x_i}``:
 
@@ -21,7 +21,7 @@ Invalid pixels carry no mass, ever: 0 (no reading), NaN / inf, RealSense z16 655
 (saturated), depths outside the camera's ``[min_range, max_range]``, pixels outside the
 region-of-interest depth band or outside ``roi_mask``.
 
-Region of interest (SPEC.md: whole-image OT is biased by the surfaces cut by the image
+Region of interest (docs/equations.md section 3: whole-image OT is biased by the surfaces cut by the image
 border, whose visible part changes as the camera moves). The band is taken from the TAUGHT
 target depth (:func:`auto_roi_band`) and applied to every current frame: the nearest
 dominant surface of the target (the plate) is found on a 1 cm depth histogram as the first
@@ -48,9 +48,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, valid_mask
 
-FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 log = logging.getLogger(__name__)
@@ -76,15 +76,10 @@ class MeasureSettings:
 
     Attributes:
         kind: ``"grid"`` (pixel-grid histogram, separable-kernel solver; the paper's form and
-            the default: it servoes best by our measurement on the simulated reference
-            scene - it removes more of a known 2 cm / 3 deg camera motion in one solve than
-            ``"cloud"`` at the same resolution and solves faster, see
-            :mod:`geoservo.transport.image_error`) or ``"cloud"`` (camera-frame 3-D
-            points, dense solver).
+            the default) or ``"cloud"`` (camera-frame 3-D points, dense solver). The
+            README's "The image term" section compares the two.
         resolution: working (rows, cols); must divide the image size. Default (30, 40):
-            16 x 16 pixel blocks of a 480 x 640 image (camera rate; (60, 80) is more
-            accurate per solve and about 3 times slower, see
-            :mod:`geoservo.transport.image_error`).
+            16 x 16 pixel blocks of a 480 x 640 image (the README compares it with (60, 80)).
         mass: ``"depth"`` (the paper: mass = depth) or ``"uniform"`` (mass = 1 per pixel).
         roi_band: (near, far) depth band in metres, or None to take it from the taught
             target (:func:`auto_roi_band`).

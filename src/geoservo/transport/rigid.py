@@ -16,17 +16,15 @@ parameters between two point patterns", IEEE TPAMI 13(4), eqs. (38)-(42) with sc
 
 In the image term the pairs are the current camera-frame points and their barycentric
 images under the optimal transport plan, the weights the plan's row masses, so ``F`` is the
-rigid motion that best realises the transport map ``T*`` (SPEC.md, "transport map T*").
+rigid motion that best realises the transport map ``T*`` (docs/equations.md section 3, "transport map T*").
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from geoservo.lie import SE3
-
-FloatArray = NDArray[np.float64]
 
 
 def weighted_procrustes(X: ArrayLike, Y: ArrayLike, w: ArrayLike | None = None) -> SE3:
