@@ -221,9 +221,14 @@ def test_record_then_replay(taught: Path, tmp_path: Path) -> None:
 
 
 def xarm_servo(taught: Path, out: Path, hooks: Hooks, *extra: str) -> int:
+    """``geoservo servo`` on the fake xArm in real time. The loop watchdog is widened to
+    1 s here: inside the full suite the real-time loop stalled past 5 periods once
+    (81-130 ms in a CI run; not when these tests run alone), and these tests check other
+    faults; the watchdog itself is tested on a virtual clock in tests/test_live_faults.py."""
     return cli(
         "servo", "--arm", "xarm", "--ip", "10.0.0.2", "--camera", f"replay:{taught}",
-        "--target", taught, "--out", out, "--no-figures", "-q", *extra, hooks=hooks,
+        "--target", taught, "--out", out, "--no-figures", "-q", "--watchdog-periods", "100",
+        *extra, hooks=hooks,
     )  # fmt: skip
 
 

@@ -100,6 +100,7 @@ def _add_safety_flags(p: Any) -> None:
         ("--max-angular-accel", "angular_accel_limit", "RAD/S2", "angular acceleration limit, rad/s^2"),
         ("--command-rate", "command_rate_hz", "HZ", "rate the xArm is read and commanded at, Hz"),
         ("--call-timeout", "call_timeout_s", "S", "an SDK call slower than this is a dead link, s"),
+        ("--watchdog-periods", "watchdog_periods", "N", "loop watchdog: command periods without a command"),
     )
     for flag, key, metavar, text in flags:
         p.add_argument(
