@@ -312,7 +312,7 @@ class GuardedArm(Device):
             self.arm.stop()
 
 
-class DecimatedArm:
+class DecimatedArm(Device):
     """Talks to the arm controller at ``rate_hz`` while the law runs at its own rate.
 
     The servo loop reads the state and sends a command every law step (e.g.
@@ -352,17 +352,6 @@ class DecimatedArm:
     def disconnect(self) -> None:
         self.arm.disconnect()
 
-    def __enter__(self) -> DecimatedArm:
-        self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.disconnect()
 
     def read_joint_state(self) -> JointState:
         """The arm's state when a controller period is due, else the predicted one."""
