@@ -42,9 +42,9 @@ def world() -> dict:
     }
 
 
-def _term(world: dict, **kw: object) -> ImageTerm:
+def _term(world: dict, mode: str = "hybrid", **kw: object) -> ImageTerm:
     s = ImageServoSettings(image=world["image"], **kw)  # type: ignore[arg-type]
-    taught = world["taught"].T_base_flange if s.mode == "hybrid" else None
+    taught = world["taught"].T_base_flange if mode == "hybrid" else None
     return ImageTerm(s, world["target"], world["scenario"].camera.T_flange_cam, taught)
 
 

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 from geoservo.cli_live import register
+from geoservo.files import load_target
+from geoservo.hardware.factory import RealSenseConfig, ReplayConfig, SimCameraConfig, parse_camera
 from geoservo.hardware.replay import ReplayCamera
-from geoservo.live import Hooks, load_target, parse_camera_spec
+from geoservo.pipeline import Hooks
 from geoservo.robot.model import ArmModel, forward_kinematics
 from geoservo.servo import RunLog
 from geoservo.sim.scene import CameraMount
@@ -175,13 +177,14 @@ def test_servo_replays_the_reference_frames(reference_dir: Path, tmp_path: Path)
 
 
 def test_camera_specs() -> None:
-    assert parse_camera_spec("sim").kind == "sim"
-    assert parse_camera_spec("realsense").kind == "realsense"
-    spec = parse_camera_spec("replay:a.npz,dir/,b.npz")
-    assert spec.kind == "replay" and spec.paths == (Path("a.npz"), Path("dir"), Path("b.npz"))
+    assert parse_camera("sim") == SimCameraConfig()
+    assert isinstance(parse_camera("realsense"), RealSenseConfig)
+    spec = parse_camera("replay:a.npz,dir/,b.npz")
+    assert isinstance(spec, ReplayConfig) and spec.paths == (Path("a.npz"), Path("dir"), Path("b.npz"))
+    assert str(spec) == "replay:a.npz,dir,b.npz"
     for bad in ("replay:", "webcam"):
-        with pytest.raises(ValueError):
-            parse_camera_spec(bad)
+        with pytest.raises(ValueError, match=r"replay|camera"):
+            parse_camera(bad)
 
 
 # ----- 4. record, then replay the recording ---------------------------------------

@@ -26,7 +26,7 @@ import pytest
 import geoservo.live as live
 from geoservo.cli_live import register
 from geoservo.control.servo_law import Command
-from geoservo.live import Hooks
+from geoservo.pipeline import Hooks
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
 from geoservo.servo import RunLog
 
@@ -234,7 +234,9 @@ def test_collision_reported_by_the_callback(taught: Path, tmp_path: Path) -> Non
 
 
 def test_nan_from_the_law(taught: Path, tmp_path: Path, monkeypatch: Any, capsys: Any) -> None:
-    real_build = live.build_law
+    import geoservo.pipeline as pipeline
+
+    real_build = pipeline.build_law
 
     class PoisonedLaw:
         """The real law, whose twist turns NaN after 40 steps."""
@@ -256,7 +258,7 @@ def test_nan_from_the_law(taught: Path, tmp_path: Path, monkeypatch: Any, capsys
     def poisoned_build(scenario: Any, model: Any) -> Any:
         return PoisonedLaw(real_build(scenario, model))
 
-    monkeypatch.setattr(live, "build_law", poisoned_build)
+    monkeypatch.setattr(pipeline, "build_law", poisoned_build)
     rig = Rig()
     assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
     api = rig.api

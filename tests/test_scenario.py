@@ -119,17 +119,15 @@ def test_cli_has_the_hardware_commands(tmp_path: Path, capsys: pytest.CaptureFix
 def test_transport_and_image_settings_parse() -> None:
     import tomllib
 
-    from geoservo.scenario import image_settings
-
     text = MINIMAL + (
         "[controller]\nmode = 'hybrid'\not_update = 'init'\nhorizon = 0.7\n"
         "[transport]\nkind = 'cloud'\nresolution = [30, 40]\nepsilon = 0.001\ntol = 0.001\n"
         "[camera]\nnoise_sigma_at_1m = 0.001\ndropout = 0.01\n"
     )
     s = parse_scenario(tomllib.loads(text))
-    assert s.controller.mode == "hybrid" and s.controller.ot_update == "init"
-    assert s.controller.horizon == 0.7 and s.noise == (0.001, 0.01)
-    img = image_settings(s.transport)
+    assert s.controller.mode == "hybrid" and s.controller.image.ot_update == "init"
+    assert s.controller.image.horizon == 0.7 and s.noise == (0.001, 0.01)
+    img = s.controller.image.image  # [transport], parsed once at load time
     assert img.measure.kind == "cloud" and img.measure.resolution == (30, 40)
     assert img.epsilon == 0.001 and img.tol == 0.001
     with pytest.raises(ScenarioError, match="transport: unknown key 'colour'"):

@@ -163,6 +163,7 @@ def _hybrid_frames(sim: Any, scenario: Any, model: Any) -> tuple[Any, Any, list[
 
     hybrid = replace(scenario, controller=replace(scenario.controller, mode="hybrid"))
     taught = teach(sim, hybrid, model)
+    assert taught.T_base_feature is not None
     D = SE3.from_xyz_rpy([0.008, -0.005, 0.004], [0.0, 0.01, 0.02])
     n_frames = 24
     frames = []
@@ -178,12 +179,12 @@ def _camera_compute_ms(
 ) -> float:
     """Median compute (ms) of one hybrid every_frame step on a camera frame: image estimate + law."""
     from geoservo.control.servo_law import LawState
-    from geoservo.experiment import build_image_term
+    from geoservo.pipeline import build_controller
     from geoservo.robot.model import compute_terms
 
     intr = hybrid.camera.intrinsics
     data = model.create_data()
-    term = build_image_term(hybrid, taught.depth, taught.T_base_flange)
+    term = build_controller(hybrid).image_term(taught)
     assert term is not None
     q = np.asarray(hybrid.target_q)
     n_frames = len(frames)
@@ -214,16 +215,17 @@ def _image_term_rows(
     sim: Any, scenario: Any, model: Any, target: Any, law: Any, repeats: int
 ) -> list[dict[str, Any]]:
     """The hybrid step on a camera frame (paper scene and twin) and the cold (init) solve."""
-    from geoservo.experiment import build_image_term
+    from geoservo.pipeline import build_controller
 
     hybrid, taught, frames = _hybrid_frames(sim, scenario, model)
     ours = _camera_compute_ms(hybrid, taught, frames, model, target, law, repeats)
     intr = hybrid.camera.intrinsics
     n = max(2 * len(frames), repeats // 4)
     cold_iters: list[int] = []
+    controller = build_controller(hybrid)
 
     def cold() -> None:
-        fresh = build_image_term(hybrid, taught.depth, taught.T_base_flange)
+        fresh = controller.image_term(taught)
         assert fresh is not None
         info = fresh.on_frame(frames[-1], intr, taught.T_base_flange)
         cold_iters.append(info.iterations)

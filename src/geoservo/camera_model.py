@@ -1,4 +1,4 @@
-"""Pinhole depth-camera model: intrinsics, depth conversion, back-projection.
+"""Pinhole depth-camera model: intrinsics, the z16 depth codec, back-projection.
 
 Conventions (OpenCV / RealSense optical frame): ``x`` right, ``y`` down,
 ``z`` along the optical axis, pixel ``(u, v)`` = (column, row) with the
@@ -120,6 +120,25 @@ def depth_to_metres(depth: NDArray[np.generic], depth_scale: float = 0.001) -> F
     out = arr.astype(np.float64, copy=True)
     out[~np.isfinite(out) | (out < 0)] = 0.0
     return out
+
+
+def depth_to_z16(depth_m: object, depth_scale: float = 0.001) -> NDArray[np.uint16]:
+    """Float metres to RealSense z16 units of ``depth_scale`` m: the inverse of :func:`depth_to_metres`.
+
+    Invalid readings (0, negative, NaN, inf) become 0. A valid depth rounds to at least
+    1 unit (so a valid reading stays valid, however near) and at most 65534 (65535 is
+    reserved for saturated).
+
+    Raises:
+        ValueError: ``depth_scale`` is not a positive finite number.
+    """
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale must be a positive number of metres per unit, got {depth_scale}")
+    d = np.asarray(depth_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    units = np.clip(np.rint(np.where(valid, d, 0.0) / depth_scale), 1, Z16_SATURATED - 1)
+    return np.where(valid, units, 0).astype(np.uint16)
 
 
 def back_project(

@@ -21,72 +21,44 @@ log = logging.getLogger("geoservo")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
+    from geoservo.cli_progress import RunProgress, frames_of
     from geoservo.experiment import run_experiment
-    from geoservo.results import format_table, summary, write_summary, write_trajectories
-    from geoservo.scenario import load_scenario
+    from geoservo.pipeline import write_outputs
+    from geoservo.results import format_table
+    from geoservo.scenario import load_scenario, with_overrides
 
-    scenario = load_scenario(args.scenario)
-    if args.pose:
-        scenario = scenario.with_initial(args.pose)
-    if args.mode or args.drive:
-        from dataclasses import replace
-
-        c = scenario.controller
-        scenario = replace(
-            scenario,
-            controller=replace(c, mode=args.mode or c.mode, drive=args.drive or c.drive),
-        )
+    scenario = with_overrides(load_scenario(args.scenario), mode=args.mode, drive=args.drive, poses=args.pose)
     out = Path(args.out)
-    max_frames = int(scenario.run.max_time * scenario.controller.camera_rate_hz) + 1
-    bars: dict[str, tqdm] = {}
-
-    def on_frame(name: str, k: int, run: object) -> None:
-        if name not in bars:
-            for b in bars.values():
-                b.close()
-            bars[name] = tqdm(
-                total=max_frames,
-                desc=f"{name:<8}",
-                unit="frame",
-                leave=True,
-                disable=args.quiet,
-                file=sys.stderr,
-            )
-        bar = bars[name]
-        bar.update(1)
-        rows = run.rows  # type: ignore[attr-defined]
-        bar.set_postfix(
-            d=f"{rows['geodesic'][-1]:.3f}",
-            mm=f"{1e3 * rows['position_error'][-1]:.2f}",
-            deg=f"{57.2958 * rows['rotation_error'][-1]:.3f}",
-            refresh=False,
-        )
-
+    progress = RunProgress(frames_of(scenario.run.max_time, scenario.controller.camera_rate_hz), args.quiet)
     t0 = time.perf_counter()
-    result = run_experiment(scenario, on_frame=on_frame)
-    for b in bars.values():
-        b.close()
+    try:
+        result = run_experiment(scenario, on_frame=progress, raise_errors=False)
+    finally:
+        progress.close()
     wall = time.perf_counter() - t0
-    content = summary(
-        scenario.name,
-        result.runs,
-        {"wall_time_s": wall, "mode": scenario.controller.mode, "drive": scenario.controller.drive},
+    error = result.error
+    interrupted = any(o.interrupted for o in result.outcomes)
+    extra = {
+        "wall_time_s": wall,
+        "mode": scenario.controller.mode,
+        "drive": scenario.controller.drive,
+        "converged": bool(result.outcomes) and all(o.converged for o in result.outcomes),
+        "interrupted": interrupted,
+        "error": None if error is None else f"{type(error).__name__}: {error}",
+    }
+    content, written = write_outputs(
+        out, scenario.name, result.teaching, result.outcomes, extra, figures=not args.no_figures
     )
-    traj = result.trajectories()
-    write_trajectories(out / "trajectories.npz", traj)
-    write_summary(out / "summary.json", content)
-    if not args.no_figures:
-        from geoservo.plots import write_all_figures
-
-        write_all_figures(traj, out / "figures")
-    print(format_table(content))
-    print(
-        f"wrote {out / 'summary.json'}, {out / 'trajectories.npz'}, {out / 'figures'}/ "
-        f"in {wall:.1f} s"
-    )
-    return 0 if all(r.converged for r in result.runs) else 1
+    if content["runs"]:
+        print(format_table(content))
+    print("wrote " + ", ".join(str(p) for p in written if p.suffix != ".png") + f" in {wall:.1f} s")
+    if interrupted:
+        print("geoservo: interrupted", file=sys.stderr)
+        return 130
+    if error is not None:
+        print(f"geoservo: error: {type(error).__name__}: {' '.join(str(error).split())}", file=sys.stderr)
+        return 1
+    return 0 if extra["converged"] and len(result.outcomes) == len(scenario.initial) else 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -102,6 +74,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from geoservo.control.modes import DRIVES, MODES
+
     p = argparse.ArgumentParser(
         prog="geoservo",
         description="Geometric visual servoing via optimal transport (Canzini, Pope, Tiwari).",
@@ -116,8 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--out", type=Path, default=Path("runs/paper"), help="output folder")
     r.add_argument("--pose", action="append", help="run only this initial pose (repeatable)")
-    r.add_argument("--mode", choices=["pose", "hybrid", "image"], help="override controller.mode")
-    r.add_argument("--drive", choices=["torque", "velocity"], help="override controller.drive")
+    r.add_argument("--mode", choices=MODES, help="override controller.mode (default: the scenario's)")
+    r.add_argument("--drive", choices=DRIVES, help="override controller.drive (default: the scenario's)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=_cmd_run)
@@ -140,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    from geoservo.scenario import ScenarioError
+    from geoservo.errors import ScenarioError
 
     try:
         return int(args.func(args))

@@ -13,8 +13,8 @@ function takes the parsed arguments and returns the exit code:
 Safety flags (``--max-speed``, ``--workspace``, ``--tcp-offset``, ...) override
 the target file's and the scenario's ``[safety]`` settings, and only when given.
 
-The status line (one per camera frame) goes to stderr; the result table and the
-list of files written go to stdout.
+The progress bar (one per run) goes to stderr; the result table and the list of files
+written go to stdout.
 """
 
 from __future__ import annotations
@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from geoservo.control.modes import DRIVES, MODES
+from geoservo.errors import ScenarioError
 from geoservo.hardware.errors import HardwareError, MissingExtraError, SafetyError
-from geoservo.scenario import MODES, ScenarioError
 
 _CAMERA_HELP = (
     "depth camera: sim, realsense, or replay:PATH where PATH is an npz file (a target / "
@@ -37,10 +38,10 @@ _CAMERA_HELP = (
 
 
 def _camera_type(text: str) -> Any:
-    from geoservo.live import parse_camera_spec
+    from geoservo.hardware.factory import parse_camera
 
     try:
-        return parse_camera_spec(text)
+        return parse_camera(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from exc
 
@@ -150,7 +151,7 @@ def _safety_flags(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _hooks(kwargs: dict[str, Any]) -> Any:
-    from geoservo.live import Hooks
+    from geoservo.pipeline import Hooks
 
     hooks = kwargs.get("hooks")
     return hooks if hooks is not None else Hooks()
@@ -188,25 +189,10 @@ def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
     return 0
 
 
-def _status_printer(quiet: bool) -> Any:
-    if quiet:
-        return None
-
-    def status(k: int, run: Any) -> None:
-        rows = run.rows
-        sys.stderr.write(
-            f"step {k:5d}  d {float(rows['geodesic'][-1]):8.4f}  "
-            f"pos {1e3 * float(rows['position_error'][-1]):8.3f} mm  "
-            f"rot {float(np.degrees(rows['rotation_error'][-1])):8.4f} deg  "
-            f"loop {float(rows['loop_ms'][-1]):6.2f} ms\n"
-        )
-
-    return status
-
-
 def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
     """Run ``geoservo servo``; ``kwargs`` may carry ``hooks=`` (:class:`geoservo.live.Hooks`)."""
-    from geoservo.live import ServoOptions, servo_live
+    from geoservo.cli_progress import RunProgress, frames_of
+    from geoservo.live import ServoOptions, servo_live, servo_scenario
     from geoservo.results import format_table
 
     opts = ServoOptions(
@@ -228,7 +214,13 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         safety=_safety_flags(args),
     )
     try:
-        outcome = servo_live(opts, _hooks(kwargs), on_status=_status_printer(args.quiet))
+        scenario = servo_scenario(opts)
+        frames = frames_of(scenario.run.max_time, scenario.controller.camera_rate_hz)
+        progress = RunProgress(frames, args.quiet)
+        try:
+            outcome = servo_live(opts, _hooks(kwargs), on_status=lambda k, run: progress(opts.name, k, run))
+        finally:
+            progress.close()
     except (ScenarioError, MissingExtraError) as exc:
         return _error(_one_line(exc))
     except (HardwareError, SafetyError) as exc:
@@ -314,8 +306,10 @@ def register(subparsers: Any) -> None:
         "servo",
         help="servo to a taught target (Algorithm 1) on the simulator or the xArm",
         description=(
-            "Run Algorithm 1 (the loop of `geoservo run`) to the target file's pose, with the "
-            "arm behind the safety layer (speed limits, workspace box, NaN stop, watchdogs). "
+            "Run Algorithm 1 (the pipeline of `geoservo run`) to the target file's pose. The xArm "
+            "is behind the safety layer (speed limits, workspace box, NaN stop, watchdogs); the "
+            "simulated arm too when the scenario has [safety], the target stores safety "
+            "settings, or safety flags are given. "
             "Simulated arm: starts at --start, else at a replay's first recorded joint "
             "angles, else at the scenario's first initial pose (paper: pose1); torque drive by "
             "default (the scenario's), SimPacer. xArm: velocity drive, real-time pacing, starts "
@@ -331,12 +325,13 @@ def register(subparsers: Any) -> None:
     s.add_argument(
         "--mode",
         choices=MODES,
-        default="pose",
-        help="controller mode: pose (u_ES + u_DI), hybrid (+ u_DC), image (no taught pose)",
+        default=None,
+        help="controller mode: pose (u_ES + u_DI), hybrid (+ u_DC), image (no taught pose); "
+        "default: the scenario's",
     )
     s.add_argument(
         "--drive",
-        choices=("torque", "velocity"),
+        choices=DRIVES,
         default=None,
         help="sim: default the scenario's (torque); xArm: velocity only",
     )
@@ -379,7 +374,7 @@ def register(subparsers: Any) -> None:
     )
     s.add_argument("--name", default="servo", help="run name in the outputs (default servo)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    s.add_argument("-q", "--quiet", action="store_true", help="no per-frame status line")
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_servo)
 
 

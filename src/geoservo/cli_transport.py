@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from geoservo.camera_model import CameraIntrinsics
+from geoservo.errors import FileFormatError
+from geoservo.files import load_depth_file
 
 #: default working resolution of this offline command per measure kind (the closed loop's
 #: default is 30 x 40 for both: camera rate)
@@ -36,72 +37,7 @@ OFFLINE_RESOLUTION = {"grid": (60, 80), "cloud": (30, 40)}
 
 
 class _BadInputError(Exception):
-    pass
-
-
-def _scalar(z: Any, key: str) -> float | None:
-    if key not in z.files:
-        return None
-    try:
-        return float(np.asarray(z[key]).reshape(-1)[0])
-    except (ValueError, IndexError, TypeError) as exc:
-        raise _BadInputError(f"{key} must be a number") from exc
-
-
-def load_depth_file(path: Path) -> tuple[np.ndarray, CameraIntrinsics, dict[str, np.ndarray]]:
-    """Depth image (float metres, 0 invalid), intrinsics and the other arrays of an npz."""
-    from geoservo.camera_model import depth_to_metres
-
-    if not path.is_file():
-        raise _BadInputError(f"{path}: no such file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except Exception as exc:  # any unreadable file is bad input
-        raise _BadInputError(f"{path}: not a readable npz file ({exc})") from exc
-    with z:
-        scale = _scalar(z, "depth_scale") or 0.001
-        if "depth_image" in z.files:
-            raw = np.asarray(z["depth_image"])
-            if raw.dtype != np.uint16 and not np.issubdtype(raw.dtype, np.floating):
-                raise _BadInputError(f"{path}: depth_image must be uint16 (z16 mm), got {raw.dtype}")
-            try:
-                depth = depth_to_metres(raw, scale)
-            except ValueError as exc:
-                raise _BadInputError(f"{path}: depth_image: {exc}") from exc
-        elif "depth_m" in z.files:
-            try:
-                depth = depth_to_metres(np.asarray(z["depth_m"], dtype=np.float64))
-            except ValueError as exc:
-                raise _BadInputError(f"{path}: depth_m: {exc}") from exc
-        else:
-            raise _BadInputError(
-                f"{path}: no depth: expected depth_image (uint16 mm) or depth_m (float m), "
-                f"found {sorted(z.files)}"
-            )
-        if depth.ndim != 2:
-            raise _BadInputError(f"{path}: the depth must be a 2-D image, got shape {depth.shape}")
-        h, w = depth.shape
-        vals = {k: _scalar(z, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
-        rng = {k: _scalar(z, k) for k in ("min_range", "max_range")}
-        extra = {k: np.asarray(z[k]) for k in ("pose", "q_vals", "T_flange_cam") if k in z.files}
-    width = int(vals["width"] or w)
-    height = int(vals["height"] or h)
-    if (height, width) != (h, w):
-        raise _BadInputError(f"{path}: width/height {width}x{height} do not match the depth {w}x{h}")
-    try:
-        intr = CameraIntrinsics(
-            width=w,
-            height=h,
-            fx=vals["fx"] or 385.0 * w / 640.0,
-            fy=vals["fy"] or 385.0 * w / 640.0,
-            cx=vals["cx"] if vals["cx"] is not None else (w - 1) / 2.0,
-            cy=vals["cy"] if vals["cy"] is not None else (h - 1) / 2.0,
-            min_range=rng["min_range"] if rng["min_range"] is not None else 0.1,
-            max_range=rng["max_range"] if rng["max_range"] is not None else 4.0,
-        )
-    except ValueError as exc:
-        raise _BadInputError(f"{path}: intrinsics: {exc}") from exc
-    return depth, intr, extra
+    """Bad arguments (one line, exit 2)."""
 
 
 def _print_F(label: str, F: Any) -> None:
@@ -168,8 +104,11 @@ def _cmd_transport(args: argparse.Namespace) -> int:
     from geoservo.transport.measure import MeasureSettings, depth_measure
 
     try:
-        d_t, intr, extra_t = load_depth_file(Path(args.target))
-        d_c, intr_c, _ = load_depth_file(Path(args.current))
+        try:
+            d_t, intr, extra_t = load_depth_file(Path(args.target))
+            d_c, intr_c, _ = load_depth_file(Path(args.current))
+        except FileFormatError as exc:
+            raise _BadInputError(str(exc)) from exc
         if intr_c.shape != intr.shape:
             raise _BadInputError(
                 f"{args.current}: image {intr_c.shape} differs from the target's {intr.shape}"

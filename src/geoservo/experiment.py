@@ -1,10 +1,12 @@
 """The paper's experiment in simulation: teach the target, servo from every initial pose.
 
-``run_experiment(scenario)`` builds the MuJoCo world and the controller's
-(independent) pinocchio model, teaches the target (moves the arm to the
-target joint angles, places the feature, records the target depth map),
-applies the scenario's feature displacement, then runs Algorithm 1 from each
-initial pose through :func:`geoservo.servo.run_servo`.
+``run_experiment(scenario)`` is :mod:`geoservo.pipeline` with the simulated world: the
+controller's (independent) pinocchio model and law (:func:`~geoservo.pipeline.build_controller`),
+the MuJoCo world with the target taught at the scenario's target joint angles and the
+feature then moved by its ``feature_offset`` (:class:`~geoservo.pipeline.SimulatedDevices`),
+and Algorithm 1 from each initial pose (:func:`~geoservo.pipeline.servo_runs`).
+``geoservo run`` calls it; ``geoservo servo --arm sim`` runs the same pipeline from a
+target file.
 """
 
 from __future__ import annotations
@@ -12,210 +14,108 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import ArrayLike
 
-from geoservo._types import FloatArray
-from geoservo.control.servo_law import ServoLaw
-from geoservo.lie import SE3
-from geoservo.robot.model import ArmModel, forward_kinematics
-from geoservo.scenario import Scenario, ScenarioError
-from geoservo.servo import LoopSettings, RunLog, run_servo
-from geoservo.sim.scene import feature_in_view
-from geoservo.sim.simulator import SimArm, SimCamera, SimPacer, Simulator
-
-if TYPE_CHECKING:
-    from geoservo.image_term import ImageTerm
+from geoservo.hardware.safety import SafetyConfig
+from geoservo.pipeline import (
+    RunOutcome,
+    SimulatedDevices,
+    Start,
+    Teaching,
+    build_controller,
+    build_law,
+    loop_settings,
+    place_feature,
+    servo_runs,
+    teach_in_simulator,
+    trajectories,
+)
+from geoservo.scenario import Scenario
+from geoservo.servo import RunLog
 
 log = logging.getLogger(__name__)
 
-
-@dataclass
-class Teaching:
-    """What was taught at the target: flange pose, feature pose and depth map."""
-
-    T_base_flange: SE3
-    T_base_feature: SE3
-    depth: FloatArray
+#: The teaching in the simulator (the name earlier releases had).
+teach = teach_in_simulator
 
 
 @dataclass
 class ExperimentResult:
+    """The runs of one scenario.
+
+    Attributes:
+        scenario: what was run.
+        teaching: the taught target.
+        outcomes: one per run made (a failed run ends the experiment early).
+    """
+
     scenario: Scenario
     teaching: Teaching
-    runs: list[RunLog]
+    outcomes: list[RunOutcome]
+
+    @property
+    def runs(self) -> list[RunLog]:
+        """The trajectories of the runs that processed at least one frame."""
+        return [o.run for o in self.outcomes if o.run is not None and o.run.rows]
+
+    @property
+    def error(self) -> BaseException | None:
+        """The failure that ended the experiment, if any."""
+        return next((o.error for o in self.outcomes if o.error is not None), None)
 
     def trajectories(self) -> dict[str, np.ndarray]:
         """All arrays in the trajectories.npz layout (plus ``target_depth``)."""
-        out: dict[str, np.ndarray] = {"target_depth": self.teaching.depth.astype(np.float32)}
-        out["T_base_flange_target"] = self.teaching.T_base_flange.matrix
-        for run in self.runs:
-            out.update(run.arrays())
-        return out
-
-
-def loop_settings(scenario: Scenario) -> LoopSettings:
-    c, r = scenario.controller, scenario.run
-    return LoopSettings(
-        servo_rate_hz=c.servo_rate,
-        camera_rate_hz=c.camera_rate_hz,
-        max_time=r.max_time,
-        tol_geodesic=r.tol_geodesic,
-        tol_position=r.tol_position,
-        tol_rotation_deg=r.tol_rotation_deg,
-        snapshot_steps=r.snapshot_steps,
-    )
-
-
-def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
-    c = scenario.controller
-    return ServoLaw(
-        gains=c.gains,
-        drive=c.drive,
-        dt=1.0 / c.servo_rate,
-        effort_limits=model.effort_limits,
-        limits=c.limits,
-        pose_term=c.mode != "image",
-        integral=c.integral,
-    )
-
-
-def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) -> ImageTerm | None:
-    """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``."""
-    c = scenario.controller
-    if c.mode == "pose":
-        return None
-    from geoservo.image_term import ImageServoSettings, ImageTerm
-    from geoservo.scenario import image_settings
-    from geoservo.transport.image_error import prepare_target
-
-    image = image_settings(scenario.transport)
-    target = prepare_target(target_depth, scenario.camera.intrinsics, image)
-    settings = ImageServoSettings(
-        mode=c.mode,
-        ot_update=c.ot_update,
-        horizon=c.horizon,
-        trust_translation=c.trust_translation,
-        trust_rotation=float(np.radians(c.trust_rotation_deg)),
-        target_rate_translation=c.target_rate_translation,
-        target_rate_rotation=float(np.radians(c.target_rate_rotation_deg)),
-        image=image,
-    )
-    return ImageTerm(settings, target, scenario.camera.T_flange_cam, taught if c.mode == "hybrid" else None)
-
-
-def validate(scenario: Scenario, model: ArmModel) -> None:
-    """Joint vectors within limits (errors name the field)."""
-    try:
-        model.check_joint_vector(scenario.target_q, "target.q")
-        for i, pose in enumerate(scenario.initial):
-            model.check_joint_vector(pose.q, f"initial[{i}].q ({pose.name})")
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from exc
-
-
-def place_feature(sim: Simulator, scenario: Scenario, q: ArrayLike) -> SE3:
-    """Put the arm at rest at ``q`` and the feature where the scenario says, seen from there.
-
-    Returns ``T_base_feature``.
-
-    Raises:
-        ScenarioError: if the whole plate is not in view from ``q``.
-    """
-    sim.reset(np.asarray(q, dtype=np.float64))
-    T_cam = sim.camera_pose()
-    T_feature = scenario.scene.feature_pose_for(T_cam)
-    whole, frac = feature_in_view(T_cam, T_feature, scenario.scene, scenario.camera.intrinsics)
-    if not whole and scenario.scene.from_depth is not None:
-        raise ScenarioError(
-            f"scene.from_depth: only {100 * frac:.0f} % of the recorded scene is in view at the "
-            "target pose; set target.q to the recording's joint angles (its q_vals)"
-        )
-    if not whole:
-        raise ScenarioError(
-            "scene.feature_pose: the feature is not (wholly) in view of the camera at the "
-            "target pose; place it in front of the target camera (or omit feature_pose)"
-        )
-    sim.set_feature_pose(T_feature)
-    return T_feature
-
-
-def teach(sim: Simulator, scenario: Scenario, model: ArmModel) -> Teaching:
-    """Move to the target, place the feature, record the target depth map.
-
-    Raises:
-        ScenarioError: if the whole plate is not in view at the target.
-    """
-    q = np.asarray(scenario.target_q)
-    T_feature = place_feature(sim, scenario, q)
-    depth = sim.render_depth()
-    T_target = forward_kinematics(model, model.create_data(), q)
-    return Teaching(T_target, T_feature, depth)
-
-
-def sensor_noise(scenario: Scenario) -> Callable[[FloatArray], FloatArray] | None:
-    """RealSense-like depth noise for the simulated camera, or None (the default)."""
-    sigma, dropout = scenario.noise
-    if sigma == 0 and dropout == 0:
-        return None
-    from geoservo.sim.noise import add_sensor_noise
-
-    rng = np.random.default_rng(scenario.seed)
-
-    def noise(depth: FloatArray) -> FloatArray:
-        return add_sensor_noise(depth, rng, sigma_at_1m=sigma, dropout=dropout)
-
-    return noise
+        return trajectories(self.teaching, self.runs)
 
 
 def run_experiment(
     scenario: Scenario,
     on_frame: Callable[[str, int, RunLog], None] | None = None,
+    *,
+    safety: SafetyConfig | None = None,
+    raise_errors: bool = True,
 ) -> ExperimentResult:
-    """Run every initial pose of ``scenario`` in simulation."""
-    model = ArmModel.build(scenario.model)
-    validate(scenario, model)
-    sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+    """Run every initial pose of ``scenario`` in simulation.
+
+    Args:
+        scenario: the scenario.
+        on_frame: called on every camera frame with ``(pose name, k, run)``.
+        safety: the safety layer around the simulated arm (default the scenario's
+            ``[safety]``; ``None`` there: unguarded, as the paper ran).
+        raise_errors: re-raise the failure that ended a run (hardware, safety); ``False``
+            keeps it in the result (:attr:`ExperimentResult.error`) with the partial runs.
+
+    Raises:
+        ScenarioError: invalid joint vectors, a feature out of view at the target.
+    """
+    controller = build_controller(scenario)
+    devices = SimulatedDevices(scenario, controller.model, np.asarray(scenario.target_q))
     try:
-        teaching = teach(sim, scenario, model)
-        T_feature_now = scenario.scene.feature_offset @ teaching.T_base_feature
-        sim.set_feature_pose(T_feature_now)
-        law = build_law(scenario, model)
-        settings = loop_settings(scenario)
-        noise = sensor_noise(scenario)
-        runs = []
-        for pose in scenario.initial:
-            sim.reset(np.asarray(pose.q))
-            _, frac = feature_in_view(
-                sim.camera_pose(), T_feature_now, scenario.scene, scenario.camera.intrinsics
-            )
-            if frac == 0.0:
-                log.warning("%s: the feature is not in view at the initial pose", pose.name)
-            arm, camera, pacer = SimArm(sim), SimCamera(sim, noise=noise), SimPacer(sim)
-            image_term = build_image_term(scenario, teaching.depth, teaching.T_base_flange)
-            with arm:
-                cb = None
-                if on_frame is not None:
-
-                    def cb(k: int, run: RunLog, _n: str = pose.name) -> None:
-                        on_frame(_n, k, run)
-
-                runs.append(
-                    run_servo(
-                        pose.name,
-                        arm,
-                        camera,
-                        pacer,
-                        model,
-                        teaching.T_base_flange,
-                        law,
-                        settings,
-                        on_frame=cb,
-                        image_term=image_term,
-                    )
-                )
-        return ExperimentResult(scenario, teaching, runs)
+        starts = [Start(p.name, np.asarray(p.q, dtype=np.float64)) for p in scenario.initial]
+        outcomes = servo_runs(
+            controller,
+            devices.teaching,
+            devices,
+            starts,
+            safety=safety if safety is not None else scenario.safety,
+            on_frame=on_frame,
+        )
     finally:
-        sim.close()
+        devices.close()
+    result = ExperimentResult(scenario, devices.teaching, outcomes)
+    if raise_errors and result.error is not None:
+        raise result.error
+    if raise_errors and any(o.interrupted for o in outcomes):
+        raise KeyboardInterrupt
+    return result
+
+
+__all__ = [
+    "ExperimentResult",
+    "build_law",
+    "loop_settings",
+    "place_feature",
+    "run_experiment",
+    "teach",
+]

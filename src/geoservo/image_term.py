@@ -55,6 +55,7 @@ import numpy as np
 from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
+from geoservo.control.modes import OT_UPDATES, OtUpdate, check_choice
 from geoservo.control.passivity import geometric_error, shaped_potential
 from geoservo.control.steering import steering_acceleration
 from geoservo.lie import SE3, SO3
@@ -69,15 +70,11 @@ from geoservo.transport.measure import EmptyMeasureError
 
 log = logging.getLogger(__name__)
 
-OT_UPDATES = ("every_frame", "init")
-
-
 @dataclass(frozen=True)
 class ImageServoSettings:
     """How the image term enters the law.
 
     Attributes:
-        mode: "hybrid" or "image".
         ot_update: "every_frame" (re-solve each frame, warm-started) or "init" (solve until
             one estimate is accepted, then carry it with the arm's motion).
         horizon: ``h`` (s) of the minimum-energy steering (image mode) and the time
@@ -91,8 +88,7 @@ class ImageServoSettings:
         image: measure and solver settings.
     """
 
-    mode: str = "hybrid"
-    ot_update: str = "every_frame"
+    ot_update: OtUpdate = "every_frame"
     horizon: float = 0.5
     trust_translation: float = 0.05
     trust_rotation: float = float(np.radians(5.0))
@@ -101,10 +97,7 @@ class ImageServoSettings:
     image: ImageTermSettings = field(default_factory=ImageTermSettings)
 
     def __post_init__(self) -> None:
-        if self.mode not in ("hybrid", "image"):
-            raise ValueError(f"controller.mode for the image term must be hybrid or image, got {self.mode!r}")
-        if self.ot_update not in OT_UPDATES:
-            raise ValueError(f"controller.ot_update must be one of {OT_UPDATES}, got {self.ot_update!r}")
+        check_choice(self.ot_update, OT_UPDATES, "controller.ot_update")
         if not self.horizon > 0:
             raise ValueError(f"controller.horizon must be positive, got {self.horizon}")
         for name in ("target_rate_translation", "target_rate_rotation"):
@@ -127,7 +120,15 @@ class ImageFrameInfo:
 
 
 class ImageTerm:
-    """Holds the image-derived target estimate between frames (its only state)."""
+    """Holds the image-derived target estimate between frames (its only state).
+
+    Args:
+        settings: how the term enters the law.
+        target: the taught depth measure (:func:`~geoservo.transport.image_error.prepare_target`).
+        T_flange_cam: hand-eye transform (camera optical frame in the flange frame).
+        taught: the taught flange pose ``g*`` in hybrid mode (the estimate starts there and
+            is the law's equilibrium); ``None`` in image mode.
+    """
 
     def __init__(
         self,
@@ -136,18 +137,18 @@ class ImageTerm:
         T_flange_cam: SE3,
         taught: SE3 | None = None,
     ) -> None:
-        if settings.mode == "hybrid" and taught is None:
-            raise ValueError("hybrid mode needs the taught target pose")
         self.settings = settings
         self.target = target
         self.T_flange_cam = T_flange_cam
         self.taught = taught
+        #: hybrid mode (a taught pose: the estimate is the law's equilibrium) or image mode
+        self.hybrid = taught is not None
         self.estimate: SE3 | None = None
         #: the taught camera pose as the last accepted image estimate places it (base frame):
         #: the prior of the next frame's estimate
         self._target_cam: SE3 | None = None
         #: hybrid: the energy-shaping equilibrium in use, ``g_hat`` (starts at ``g*``)
-        self.target_in_use: SE3 | None = taught if settings.mode == "hybrid" else None
+        self.target_in_use: SE3 | None = taught
         self._potentials: tuple[FloatArray, FloatArray] | None = None
         self._solved = False
 
@@ -205,7 +206,7 @@ class ImageTerm:
         if err.converged and finite:
             self._potentials = err.potentials
             correction = flange_correction(F, self.T_flange_cam)
-            if self.settings.mode == "image":
+            if not self.hybrid:
                 self.estimate = T_base_flange @ self._clip(correction)
                 accepted = True
             elif self._within_trust(correction):
@@ -282,7 +283,7 @@ class ImageTerm:
         disturbance compensation ``e(g, g*) - e(g, g_hat)`` (see the module docstring).
         """
         g = terms.T_base_flange
-        if self.settings.mode == "hybrid":
+        if self.hybrid:
             assert self.taught is not None and self.target_in_use is not None
             return np.asarray(
                 geometric_error(g, self.taught, gains) - geometric_error(g, self.target_in_use, gains),

@@ -31,7 +31,7 @@ A transform is ``{ xyz = [x, y, z], rpy = [roll, pitch, yaw] }`` (m, rad),
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -42,19 +42,27 @@ import numpy as np
 from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.gains import Gains
 from geoservo.control.integral import IntegralSettings
+from geoservo.control.modes import (
+    DRIVES,
+    MODE_TRAITS,
+    MODES,
+    OT_UPDATES,
+    Drive,
+    Mode,
+    ModeTraits,
+    check_choice,
+)
 from geoservo.control.servo_law import SpeedLimits
+from geoservo.errors import ScenarioError
 from geoservo.hardware.safety import SafetyConfig, safety_config
+from geoservo.image_term import ImageServoSettings
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmParameters
+from geoservo.servo import RunSettings
+from geoservo.sim.noise import SensorNoise
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
 from geoservo.sim.twin import DepthScene
-
-MODES = ("pose", "hybrid", "image")
-OT_UPDATES = ("every_frame", "init")
-
-
-class ScenarioError(ValueError):
-    """A scenario file is invalid; the message names the field and the fix."""
+from geoservo.transport.image_error import ImageTermSettings
 
 
 @dataclass(frozen=True)
@@ -65,24 +73,31 @@ class InitialPose:
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """``[controller]``: mode, drive, gains and rates.
+    """``[controller]``: mode, drive, gains, rates; with ``[transport]``, the image term.
 
     ``servo_rate_hz`` defaults to 1000 Hz in torque drive and 250 Hz in
     velocity drive (the xArm's Cartesian velocity mode limit).
+
+    Attributes:
+        mode: which terms the law applies (:data:`geoservo.control.modes.MODE_TRAITS`).
+        drive: torque or velocity.
+        gains: ``K_p``, ``K_R``, ``K_d``.
+        servo_rate_hz: pose-law rate, Hz (``None``: the drive's default).
+        camera_rate_hz: depth-frame rate, Hz.
+        limits: velocity-drive speed limits (``[controller.limits]``).
+        image: the image term (keys ``ot_update, horizon, trust_translation,
+            trust_rotation_deg, target_rate_translation, target_rate_rotation_deg`` of
+            ``[controller]``, and ``[transport]``); used in the modes that have one.
+        integral: the integral action (``Ki``, ``[controller.integral]``).
     """
 
-    mode: str = "pose"
-    drive: str = "torque"
+    mode: Mode = "pose"
+    drive: Drive = "torque"
     gains: Gains = field(default_factory=Gains)
     servo_rate_hz: float | None = None
     camera_rate_hz: float = 30.0
     limits: SpeedLimits = field(default_factory=SpeedLimits)
-    ot_update: str = "every_frame"
-    horizon: float = 0.5
-    trust_translation: float = 0.05
-    trust_rotation_deg: float = 5.0
-    target_rate_translation: float = 0.05
-    target_rate_rotation_deg: float = 5.0
+    image: ImageServoSettings = field(default_factory=ImageServoSettings)
     integral: IntegralSettings = field(default_factory=IntegralSettings)
 
     @property
@@ -91,20 +106,10 @@ class ControllerSettings:
             return self.servo_rate_hz
         return 1000.0 if self.drive == "torque" else 250.0
 
-
-@dataclass(frozen=True)
-class RunSettings:
-    """``[run]``: when to stop.
-
-    A run converges when the paper's distance ``d < tol_geodesic`` (Algorithm 1)
-    and the plain position and rotation errors are below their tolerances.
-    """
-
-    max_time: float = 30.0
-    tol_geodesic: float = 0.2
-    tol_position: float = 0.0005
-    tol_rotation_deg: float = 0.05
-    snapshot_steps: tuple[int, ...] = (0, 25, 50, 75, 100)
+    @property
+    def traits(self) -> ModeTraits:
+        """What :attr:`mode` applies."""
+        return MODE_TRAITS[self.mode]
 
 
 @dataclass(frozen=True)
@@ -121,9 +126,8 @@ class Scenario:
     camera: CameraMount = field(default_factory=CameraMount)
     plant: PlantSettings = field(default_factory=PlantSettings)
     model: ArmParameters = field(default_factory=ArmParameters)
-    transport: dict[str, Any] = field(default_factory=dict)
-    noise: tuple[float, float] = (0.0, 0.0)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    noise: SensorNoise = field(default_factory=SensorNoise)
+    safety: SafetyConfig | None = None
     source: str = "<memory>"
 
     def with_initial(self, names: list[str]) -> Scenario:
@@ -209,78 +213,73 @@ def _gain(value: Any, where: str, n: int) -> np.ndarray:
     return np.diag(_floats(value, where, n))
 
 
-def _controller(t: Mapping[str, Any]) -> ControllerSettings:
+#: ``[controller]`` keys of the image term, with their unit conversion to ImageServoSettings
+_IMAGE_KEYS = {
+    "ot_update": ("ot_update", None),
+    "horizon": ("horizon", 1.0),
+    "trust_translation": ("trust_translation", 1.0),
+    "trust_rotation_deg": ("trust_rotation", float(np.radians(1.0))),
+    "target_rate_translation": ("target_rate_translation", 1.0),
+    "target_rate_rotation_deg": ("target_rate_rotation", float(np.radians(1.0))),
+}
+
+
+def _choice(t: Mapping[str, Any], key: str, choices: tuple[str, ...], default: str, where: str) -> Any:
+    try:
+        return check_choice(t.get(key, default), choices, where + key)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
+def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> ControllerSettings:
     w = "controller."
+    d = ControllerSettings()
     _check_keys(
         t,
-        {
-            "mode",
-            "drive",
-            "Kp",
-            "KR",
-            "Kd",
-            "Ki",
-            "integral",
-            "servo_rate_hz",
-            "camera_rate_hz",
-            "limits",
-            "ot_update",
-            "horizon",
-            "trust_translation",
-            "trust_rotation_deg",
-            "target_rate_translation",
-            "target_rate_rotation_deg",
-        },
+        {"mode", "drive", "Kp", "KR", "Kd", "Ki", "integral", "servo_rate_hz", "camera_rate_hz", "limits"}
+        | set(_IMAGE_KEYS),
         "controller",
     )
-    mode = t.get("mode", "pose")
-    if mode not in MODES:
-        raise ScenarioError(f"controller.mode: must be one of {MODES}, got {mode!r}")
-    ot_update = t.get("ot_update", "every_frame")
-    if ot_update not in OT_UPDATES:
-        raise ScenarioError(f"controller.ot_update: must be one of {OT_UPDATES}, got {ot_update!r}")
-    drive = t.get("drive", "torque")
-    if drive not in ("torque", "velocity"):
-        raise ScenarioError(f"controller.drive: must be 'torque' or 'velocity', got {drive!r}")
-    d = Gains()
+    mode = _choice(t, "mode", MODES, d.mode, w)
+    drive = _choice(t, "drive", DRIVES, d.drive, w)
+    g = d.gains
     try:
         gains = Gains(
-            Kp=_gain(t["Kp"], w + "Kp", 3) if "Kp" in t else d.Kp,
-            KR=_gain(t["KR"], w + "KR", 3) if "KR" in t else d.KR,
-            Kd=_gain(t["Kd"], w + "Kd", 6) if "Kd" in t else d.Kd,
+            Kp=_gain(t["Kp"], w + "Kp", 3) if "Kp" in t else g.Kp,
+            KR=_gain(t["KR"], w + "KR", 3) if "KR" in t else g.KR,
+            Kd=_gain(t["Kd"], w + "Kd", 6) if "Kd" in t else g.Kd,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
     lim_t = _table(t, "limits", w)
     _check_keys(lim_t, {"joint_speed", "linear_speed", "angular_speed"}, "controller.limits")
-    dl = SpeedLimits()
     limits = SpeedLimits(
         **{
-            k: _number(lim_t.get(k, getattr(dl, k)), f"controller.limits.{k}")
+            k: _number(lim_t.get(k, getattr(d.limits, k)), f"controller.limits.{k}")
             for k in ("joint_speed", "linear_speed", "angular_speed")
         }
     )
-    integral = _integral(t, gains)
+    image: dict[str, Any] = {"image": image_settings(transport)}
+    for key, (name, unit) in _IMAGE_KEYS.items():
+        if key in t:
+            if unit is None:
+                image[name] = _choice(t, key, OT_UPDATES, d.image.ot_update, w)
+            else:
+                image[name] = unit * _number(t[key], w + key)
+    try:
+        image_servo = ImageServoSettings(**image)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
     servo = t.get("servo_rate_hz")
     return ControllerSettings(
         mode=mode,
         drive=drive,
         gains=gains,
         servo_rate_hz=None if servo is None else _number(servo, w + "servo_rate_hz"),
-        camera_rate_hz=_number(t.get("camera_rate_hz", 30.0), w + "camera_rate_hz"),
+        camera_rate_hz=_number(t.get("camera_rate_hz", d.camera_rate_hz), w + "camera_rate_hz"),
         limits=limits,
-        ot_update=ot_update,
-        horizon=_number(t.get("horizon", 0.5), w + "horizon"),
-        **{
-            k: _number(t.get(k, getattr(ControllerSettings, k)), w + k)
-            for k in (
-                "trust_translation",
-                "trust_rotation_deg",
-                "target_rate_translation",
-                "target_rate_rotation_deg",
-            )
-        },
-        integral=integral,
+        image=image_servo,
+        integral=_integral(t, gains),
     )
 
 
@@ -480,20 +479,19 @@ def _model(t: Mapping[str, Any]) -> ArmParameters:
         raise ScenarioError(f"model.{exc}") from exc
 
 
-def _noise(t: Mapping[str, Any]) -> tuple[float, float]:
+def _noise(t: Mapping[str, Any]) -> SensorNoise:
     sigma = t.get("noise_sigma_at_1m", 0.0)
     dropout = t.get("dropout", 0.0)
     for name, v in (("noise_sigma_at_1m", sigma), ("dropout", dropout)):
         if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v < 1:
             raise ScenarioError(f"camera.{name}: expected a number in [0, 1), got {v!r}")
-    return float(sigma), float(dropout)
+    return SensorNoise(float(sigma), float(dropout))
 
 
-def image_settings(transport: Mapping[str, Any]) -> Any:
+def image_settings(transport: Mapping[str, Any]) -> ImageTermSettings:
     """``ImageTermSettings`` from a ``[transport]`` table (measure keys and solver keys)."""
     from dataclasses import fields
 
-    from geoservo.transport.image_error import ImageTermSettings
     from geoservo.transport.measure import MeasureSettings
 
     measure_keys = {f.name for f in fields(MeasureSettings)} - {"roi_mask"}
@@ -507,13 +505,6 @@ def image_settings(transport: Mapping[str, Any]) -> Any:
         return ImageTermSettings(measure=MeasureSettings(**m), **o)
     except (TypeError, ValueError) as exc:
         raise ScenarioError(f"transport: {exc}") from exc
-
-
-def _transport(t: Mapping[str, Any]) -> dict[str, Any]:
-    """``[transport]``: validated now, kept as a table (built by :func:`image_settings`)."""
-    if t:
-        image_settings(t)
-    return dict(t)
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
@@ -552,21 +543,23 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         initial=tuple(initial),
         name=str(data.get("name", Path(source).stem)),
         seed=seed,
-        controller=_controller(_table(data, "controller", "")),
+        controller=_controller(_table(data, "controller", ""), _table(data, "transport", "")),
         run=_run(_table(data, "run", "")),
         scene=_scene(_table(data, "scene", ""), camera, folder),
         camera=camera,
         plant=_plant(_table(data, "plant", "")),
         model=_model(_table(data, "model", "")),
-        transport=_transport(_table(data, "transport", "")),
         noise=_noise(_table(data, "camera", "")),
-        safety=_safety(_table(data, "safety", "")),
+        safety=_safety(_table(data, "safety", "") if "safety" in data else None),
         source=source,
     )
 
 
-def _safety(t: Mapping[str, Any]) -> SafetyConfig:
-    """``[safety]``: parsed by :func:`geoservo.hardware.safety.safety_config` (its errors name the key)."""
+def _safety(t: Mapping[str, Any] | None) -> SafetyConfig | None:
+    """``[safety]``: parsed by :func:`geoservo.hardware.safety.safety_config` (its errors name the
+    key); ``None`` when the scenario has no ``[safety]`` table."""
+    if t is None:
+        return None
     try:
         return safety_config(t, where="safety")
     except ValueError as exc:
@@ -596,3 +589,34 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from exc
     return parse_scenario(data, source)
+
+
+def with_overrides(
+    scenario: Scenario,
+    *,
+    mode: str | None = None,
+    drive: str | None = None,
+    max_time: float | None = None,
+    poses: Sequence[str] | None = None,
+) -> Scenario:
+    """The scenario with the command line's overrides; an option not given (``None``) changes nothing.
+
+    Raises:
+        ScenarioError: an invalid value (the message names the option).
+    """
+    c = scenario.controller
+    try:
+        if mode is not None:
+            c = replace(c, mode=check_choice(mode, MODES, "--mode"))  # type: ignore[arg-type]
+        if drive is not None:
+            c = replace(c, drive=check_choice(drive, DRIVES, "--drive"))  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    scenario = replace(scenario, controller=c)
+    if max_time is not None:
+        if not (np.isfinite(max_time) and max_time > 0):
+            raise ScenarioError(f"--max-time must be a positive number of seconds, got {max_time}")
+        scenario = replace(scenario, run=replace(scenario.run, max_time=float(max_time)))
+    if poses:
+        scenario = scenario.with_initial(list(poses))
+    return scenario

@@ -64,19 +64,20 @@ class RealTimePacer:
 
 
 @dataclass(frozen=True)
-class LoopSettings:
-    """Rates, stop rule and snapshots of one servo run.
+class RunSettings:
+    """The stop rule and snapshots of a run: the scenario's ``[run]`` table.
+
+    A run converges when the paper's distance ``d < tol_geodesic`` (Algorithm 1)
+    and the plain position and rotation errors are below their tolerances.
 
     Attributes:
-        servo_rate_hz: pose-law rate.
-        camera_rate_hz: depth-frame rate.
         max_time: stop after this many seconds (s).
-        tol_geodesic, tol_position, tol_rotation_deg: convergence tolerances.
+        tol_geodesic: tolerance on the paper's distance ``d``.
+        tol_position: position tolerance (m).
+        tol_rotation_deg: rotation tolerance (deg).
         snapshot_steps: camera-frame indices whose depth images are kept.
     """
 
-    servo_rate_hz: float = 1000.0
-    camera_rate_hz: float = 30.0
     max_time: float = 30.0
     tol_geodesic: float = 0.2
     tol_position: float = 0.0005
@@ -89,6 +90,25 @@ class LoopSettings:
             and dist.position_error < self.tol_position
             and np.degrees(dist.rotation_error) < self.tol_rotation_deg
         )
+
+    def within(self, position: float, rotation: float) -> bool:
+        """Position (m) and rotation (rad) within the plain tolerances."""
+        return position < self.tol_position and np.degrees(rotation) < self.tol_rotation_deg
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Rates and stop rule of one servo run.
+
+    Attributes:
+        servo_rate_hz: pose-law rate, Hz.
+        camera_rate_hz: depth-frame rate, Hz.
+        stop: the stop rule and snapshots.
+    """
+
+    servo_rate_hz: float = 1000.0
+    camera_rate_hz: float = 30.0
+    stop: RunSettings = field(default_factory=RunSettings)
 
 
 @dataclass
@@ -165,7 +185,8 @@ def run_servo(
     t0 = pacer.now()
     next_frame = t0
     frame_index = 0
-    snapshots = set(settings.snapshot_steps)
+    stop = settings.stop
+    snapshots = set(stop.snapshot_steps)
     last_frame: DepthFrame | None = None
     injected = 0.0  # energy injected by target updates since the previous row (J)
     try:
@@ -245,18 +266,17 @@ def run_servo(
                     on_frame(frame_index, run)
                 frame_index += 1
                 next_frame += frame_period
-                if image_term is None and settings.converged(dist):
+                if image_term is None and stop.converged(dist):
                     run.converged = True
                     break
                 if (
                     remaining is not None
-                    and remaining[0] < settings.tol_position
-                    and np.degrees(remaining[1]) < settings.tol_rotation_deg
+                    and stop.within(*remaining)
                     and (info is None or not info.ran or info.accepted)
                 ):
                     run.converged = True
                     break
-                if now - t0 >= settings.max_time:
+                if now - t0 >= stop.max_time:
                     break
             run.saturated_steps += int(cmd.saturated)
             _send(arm, cmd)

@@ -13,7 +13,7 @@ from geoservo.camera_model import CameraIntrinsics
 from geoservo.experiment import place_feature
 from geoservo.image_term import ImageServoSettings
 from geoservo.lie import SE3, SO3
-from geoservo.scenario import ControllerSettings, load_scenario
+from geoservo.scenario import ControllerSettings, load_scenario, parse_scenario
 from geoservo.sim.simulator import Simulator
 from geoservo.transport.contraction import contraction_table
 from geoservo.transport.image_error import ImageTermSettings, estimate_image_error, prepare_target
@@ -42,9 +42,12 @@ def scene() -> Iterator[Scene]:
 
 
 def test_default_trust_region_is_one_home() -> None:
+    """The scenario's defaults are the image term's (one home: ImageServoSettings)."""
     c, s = ControllerSettings(), ImageServoSettings()
-    assert c.trust_translation == s.trust_translation
-    assert np.radians(c.trust_rotation_deg) == pytest.approx(s.trust_rotation)
+    assert c.image == s
+    parsed = parse_scenario({"target": {"q": [0.0] * 6}, "initial": [{"name": "a", "q": [0.0] * 6}]})
+    assert parsed.controller.image.trust_rotation == pytest.approx(s.trust_rotation)
+    assert parsed.controller.image.trust_translation == s.trust_translation
 
 
 def test_one_solve_contracts_out_to_the_trust_radius(scene: Scene) -> None:

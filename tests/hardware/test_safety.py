@@ -409,7 +409,7 @@ def test_scenario_safety_table() -> None:
     base = tomllib.loads((resources.files("geoservo") / "scenarios" / "paper.toml").read_text())
     s = parse_scenario({**base, "safety": {"linear_speed_limit": 0.02, "workspace_upper": [0.5, 0.5, 0.6]}})
     assert s.safety.linear_speed_limit == 0.02 and s.safety.workspace.upper == (0.5, 0.5, 0.6)
-    assert parse_scenario(base).safety == SafetyConfig()
+    assert parse_scenario(base).safety is None  # no [safety] table: the simulated arm runs unguarded
     with pytest.raises(ScenarioError, match=r"safety: unknown key\(s\) \['speed'\]"):
         parse_scenario({**base, "safety": {"speed": 1.0}})
     with pytest.raises(ScenarioError, match=r"safety\.payload_kg must be 0-5 kg"):

@@ -18,9 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geoservo.camera_model import CameraIntrinsics, depth_to_metres, warp_depth
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, depth_to_z16, warp_depth
 from geoservo.lie import SE3, SO3
-from geoservo.transport.contraction import as_z16
 from geoservo.transport.image_error import (
     ImageError,
     ImageTermSettings,
@@ -260,7 +259,7 @@ def test_real_frames_go_through_the_pipeline(reference_dir: Path) -> None:
         raw = np.load(reference_dir / f"initial_pose_{i}.npz")["depth_image"]
         target = prepare_target(raw, REAL_INTR, whole)
         for delta in (_motion([0, 0, 0], [2, 0, 0]), _motion([0, 0, 0], [0, -2, 0])):
-            moved = as_z16(warp_depth(depth_to_metres(raw), REAL_INTR, delta.matrix))
+            moved = depth_to_z16(warp_depth(depth_to_metres(raw), REAL_INTR, delta.matrix))
             err = estimate_image_error(moved, REAL_INTR, target, whole)
             assert err.converged and np.isfinite(err.cost) and err.source_mass > 0, i
             left = SO3((delta @ err.F.inverse()).rotation).angle()

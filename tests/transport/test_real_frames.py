@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geoservo.camera_model import CameraIntrinsics, depth_to_metres, valid_mask, warp_depth
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, depth_to_z16, valid_mask, warp_depth
 from geoservo.lie import SE3
-from geoservo.transport.contraction import MOTIONS, as_z16, camera_motion, contraction_table, removed
+from geoservo.transport.contraction import MOTIONS, camera_motion, contraction_table, removed
 from geoservo.transport.image_error import ImageTermSettings
 from geoservo.transport.measure import MeasureKind, MeasureSettings
 
@@ -79,7 +79,7 @@ def test_transport_command_json_on_a_realcamera_motion(real: dict[str, np.ndarra
     name = "z-2 rz-3"
     np.savez(tmp_path / "t.npz", depth_image=real["target"])
     moved = warp_depth(depth_to_metres(real["target"]), INTR, MOTIONS[name].matrix)
-    np.savez(tmp_path / "c.npz", depth_image=as_z16(moved))
+    np.savez(tmp_path / "c.npz", depth_image=depth_to_z16(moved))
     out = subprocess.run(
         [sys.executable, "-m", "geoservo.cli", "transport", str(tmp_path / "t.npz"),
          str(tmp_path / "c.npz"), "--json"],

@@ -44,6 +44,7 @@ from geoservo.control.integral import (
     integral_shift,
     integral_term,
 )
+from geoservo.control.modes import DRIVES, Drive
 from geoservo.control.passivity import PoseControl, geometric_error, pose_control, shaped_potential
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3
@@ -51,7 +52,6 @@ from geoservo.robot.model import ArmTerms
 
 log = logging.getLogger(__name__)
 
-DRIVES = ("torque", "velocity")
 
 
 @dataclass(frozen=True)
@@ -145,7 +145,7 @@ class ServoLaw:
     """
 
     gains: Gains = field(default_factory=Gains)
-    drive: str = "torque"
+    drive: Drive = "torque"
     dt: float = 0.001
     effort_limits: FloatArray = field(default_factory=lambda: np.full(6, np.inf))
     limits: SpeedLimits = field(default_factory=SpeedLimits)

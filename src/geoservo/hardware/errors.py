@@ -16,6 +16,8 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from geoservo.errors import FileFormatError
+
 
 class MissingExtraError(ImportError):
     """A vendor SDK needed by a backend is not installed.
@@ -114,8 +116,9 @@ class NotConnectedError(HardwareError, AttributeError):
     """
 
 
-class RecordingError(ValueError):
-    """A recorded depth file is missing a key or holds arrays of the wrong shape."""
+#: A recorded depth file is missing a key or holds arrays of the wrong shape (the one file
+#: error type, :class:`geoservo.errors.FileFormatError`).
+RecordingError = FileFormatError
 
 
 class EndOfRecording(EOFError):  # noqa: N818 (reads as an event, like StopIteration)

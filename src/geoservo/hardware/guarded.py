@@ -33,8 +33,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from geoservo._types import FloatArray
+from geoservo.camera_model import CameraIntrinsics
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError
-from geoservo.hardware.interfaces import Arm, DepthFrame, Device, JointState
+from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame, Device, JointState
 from geoservo.hardware.safety import (
     LimitedTwist,
     SafetyConfig,
@@ -410,4 +411,42 @@ def check_startup_pose(
     return gap
 
 
-__all__ = ["DecimatedArm", "GuardedArm", "UnsafeCommandError", "check_startup_pose"]
+class GuardedCamera(Device):
+    """A :class:`DepthCamera` that feeds a :class:`GuardedArm`'s depth watchdog.
+
+    Every :meth:`read_depth` passes the frame to ``guard.feed_depth`` and then
+    checks the watchdogs (stopping the arm and raising
+    :class:`~geoservo.hardware.errors.WatchdogTripped` if one expired), so the
+    servo loop itself needs no change. The last frame read is kept in
+    :attr:`last_frame` (with ``guard=None`` that is all it does: an unguarded run
+    that records its frames).
+    """
+
+    def __init__(self, camera: DepthCamera, guard: GuardedArm | None = None) -> None:
+        self.camera = camera
+        self.guard = guard
+        self.last_frame: DepthFrame | None = None
+        self.frames_read = 0
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.camera.intrinsics
+
+    def connect(self) -> None:
+        self.camera.connect()
+
+    def disconnect(self) -> None:
+        self.camera.disconnect()
+
+    def read_depth(self) -> DepthFrame:
+        """Read a frame, feed the depth watchdog, check the watchdogs."""
+        frame = self.camera.read_depth()
+        if self.guard is not None:
+            self.guard.feed_depth(frame)
+            self.guard.check_watchdogs()
+        self.last_frame = frame
+        self.frames_read += 1
+        return frame
+
+
+__all__ = ["DecimatedArm", "GuardedArm", "GuardedCamera", "UnsafeCommandError", "check_startup_pose"]

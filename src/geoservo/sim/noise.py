@@ -2,9 +2,44 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import numpy as np
 
 from geoservo._types import FloatArray
+
+
+class SensorNoise(NamedTuple):
+    """``[camera] noise_sigma_at_1m, dropout``: the simulated camera's depth noise.
+
+    Attributes:
+        sigma_at_1m: standard deviation of the depth noise at 1 m, m (grows as ``z^2``).
+        dropout: fraction of pixels that read 0 (no reading).
+    """
+
+    sigma_at_1m: float = 0.0
+    dropout: float = 0.0
+
+    @property
+    def enabled(self) -> bool:
+        return self.sigma_at_1m > 0 or self.dropout > 0
+
+    def sampler(self, seed: int) -> Callable[[FloatArray], FloatArray] | None:
+        """A noise function for one run, its own generator seeded by ``seed``; ``None`` if off.
+
+        Each run gets a fresh generator, so a run's noise does not depend on the runs
+        before it (``geoservo run`` and ``geoservo servo`` draw the same noise).
+        """
+        if not self.enabled:
+            return None
+        rng = np.random.default_rng(seed)
+        sigma, dropout = self.sigma_at_1m, self.dropout
+
+        def noise(depth: FloatArray) -> FloatArray:
+            return add_sensor_noise(depth, rng, sigma_at_1m=sigma, dropout=dropout)
+
+        return noise
 
 
 def add_sensor_noise(

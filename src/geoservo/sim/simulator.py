@@ -241,7 +241,7 @@ class SimCamera(Device):
         pass
 
     def disconnect(self) -> None:
-        self.sim.close()
+        """Nothing to close: the simulator is closed by its owner."""
 
     def read_depth(self) -> DepthFrame:
         self._index += 1

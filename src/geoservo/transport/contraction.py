@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservo.camera_model import CameraIntrinsics, depth_to_metres, warp_depth
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, depth_to_z16, warp_depth
 from geoservo.lie import SE3, SO3
 from geoservo.transport.image_error import ImageTermSettings, estimate_image_error, prepare_target
 
@@ -57,11 +57,6 @@ def removed(delta: SE3, F: SE3) -> tuple[float, float]:
     return pct_t, pct_r
 
 
-def as_z16(depth_m: np.ndarray) -> np.ndarray:
-    """Float metres as RealSense z16 millimetres (0 stays 0: no reading)."""
-    return np.clip(np.rint(np.asarray(depth_m) * 1e3), 0, 65534).astype(np.uint16)
-
-
 @dataclass(frozen=True)
 class ContractionRow:
     """One motion of a contraction table."""
@@ -85,7 +80,7 @@ def contraction_table(
     target = prepare_target(taught, intrinsics, settings)
     rows = []
     for name, delta in motions.items():
-        frame = as_z16(warp_depth(metres, intrinsics, delta.matrix))
+        frame = depth_to_z16(warp_depth(metres, intrinsics, delta.matrix))
         err = estimate_image_error(frame, intrinsics, target, settings)
         t, r = removed(delta, err.F)
         rows.append(ContractionRow(name, t, r, err.solve_ms, err.iterations, err.converged))

@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geoservo._types import FloatArray
-from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, valid_mask
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, valid_mask
 
 BoolArray = NDArray[np.bool_]
 
@@ -168,13 +168,7 @@ def depth_in_metres(depth: object, intrinsics: CameraIntrinsics, depth_scale: fl
         ValueError: wrong ndim, unsupported dtype, or a size that does not match the
             intrinsics.
     """
-    arr = _checked_image(depth, intrinsics)
-    if arr.dtype == np.uint16:
-        out = arr.astype(np.float64) * depth_scale
-        out[arr == Z16_SATURATED] = 0.0  # 0 stays 0 (and is below any min_range > 0)
-    else:
-        out = arr.astype(np.float64, copy=True)
-    # one test for NaN, inf, negative and out-of-range: NaN compares false
+    out = depth_to_metres(_checked_image(depth, intrinsics), depth_scale)  # the one z16 decoder
     with np.errstate(invalid="ignore"):
         inside = (out >= intrinsics.min_range) & (out <= intrinsics.max_range)
     out[~inside] = 0.0

@@ -1,0 +1,230 @@
+"""Devices from typed configs: one small config per backend, one factory per interface.
+
+Arms: :class:`SimArmConfig` (the MuJoCo plant of the scenario) and
+:class:`~geoservo.hardware.xarm.XArmConfig` (a UFactory xArm). Cameras:
+:class:`SimCameraConfig` (the renderer riding on the simulated arm),
+:class:`~geoservo.hardware.realsense.RealSenseConfig` and :class:`ReplayConfig` (recorded
+npz files). :func:`parse_camera` turns the command line's ``sim`` / ``realsense`` /
+``replay:PATH[,PATH...]`` into one of them; :func:`make_camera` and :func:`make_arm` build
+the device, looking the builder up by the config's type (a new backend is one config
+class and one builder).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from geoservo.errors import FileFormatError, ScenarioError
+from geoservo.hardware.interfaces import Arm, DepthCamera
+from geoservo.hardware.realsense import RealSenseConfig
+from geoservo.hardware.safety import SafetyConfig
+from geoservo.hardware.xarm import XArmConfig
+
+#: Longest wait for a RealSense frame, ms.
+REALSENSE_TIMEOUT_MS = 1000.0
+
+
+class DeviceConfigError(ScenarioError):
+    """A device option is invalid (one line naming the option and the fix)."""
+
+
+@dataclass(frozen=True)
+class SimArmConfig:
+    """The simulated arm: the scenario's MuJoCo plant (no settings of its own)."""
+
+    def __str__(self) -> str:
+        return "sim"
+
+
+@dataclass(frozen=True)
+class SimCameraConfig:
+    """The simulated depth camera: rendered from the simulated arm's camera mount."""
+
+    def __str__(self) -> str:
+        return "sim"
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Recorded depth frames played as a camera.
+
+    Attributes:
+        paths: npz files and / or directories (their ``*.npz`` in name order), in order.
+        loop: start again after the last frame.
+    """
+
+    paths: tuple[Path, ...]
+    loop: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.paths:
+            raise DeviceConfigError("replay: needs a path, e.g. replay:frames/ or replay:a.npz,b.npz")
+
+    def __str__(self) -> str:
+        return "replay:" + ",".join(str(p) for p in self.paths)
+
+
+ArmConfig = SimArmConfig | XArmConfig
+CameraConfig = SimCameraConfig | RealSenseConfig | ReplayConfig
+
+
+def parse_camera(text: str) -> CameraConfig:
+    """``sim``, ``realsense`` or ``replay:PATH[,PATH...]`` as a camera config.
+
+    Raises:
+        DeviceConfigError: anything else (the message lists the accepted forms).
+    """
+    s = text.strip()
+    if s == "sim":
+        return SimCameraConfig()
+    if s == "realsense":
+        return RealSenseConfig()
+    if s.startswith("replay:"):
+        parts = [p.strip() for p in s[len("replay:") :].split(",") if p.strip()]
+        return ReplayConfig(tuple(Path(p) for p in parts))
+    raise DeviceConfigError(
+        f"unknown camera {text!r}: use sim, realsense, or replay:PATH "
+        "(PATH an npz file, a directory of them, or a comma-separated list)"
+    )
+
+
+def camera_name(config: CameraConfig) -> str:
+    """How the command line spells ``config`` (``sim``, ``realsense``, ``replay:...``)."""
+    return "realsense" if isinstance(config, RealSenseConfig) else str(config)
+
+
+@dataclass(frozen=True)
+class DeviceContext:
+    """What the builders may need beside the config.
+
+    Attributes:
+        sim: the :class:`~geoservo.sim.simulator.Simulator` of a simulated arm (``None``: none).
+        rs_module: a stand-in ``pyrealsense2`` module (tests).
+        depth_timeout_ms: a RealSense waits at most this long for a frame (and at most
+            :data:`REALSENSE_TIMEOUT_MS`), so a stalled camera ends the run.
+        api_factory: the xArm SDK factory ``(ip, is_radian=True) -> XArmAPI`` (tests).
+        sleep: the xArm backend's sleep (its settle pauses on connect).
+        safety: the xArm's limits, tool and controller-side settings.
+        joint_limits: ``(lower, upper)`` (6,) model joint limits, rad.
+        clock: the xArm backend's clock, s.
+    """
+
+    sim: Any = None
+    rs_module: Any = None
+    depth_timeout_ms: float | None = None
+    api_factory: Callable[..., Any] | None = None
+    sleep: Callable[[float], None] = time.sleep
+    safety: SafetyConfig | None = None
+    joint_limits: tuple[ArrayLike, ArrayLike] | None = None
+    clock: Callable[[], float] = time.monotonic
+
+
+def _sim_camera(config: SimCameraConfig, ctx: DeviceContext) -> DepthCamera:
+    if ctx.sim is None:
+        raise DeviceConfigError("--camera sim needs --arm sim (the simulated camera rides on it)")
+    from geoservo.sim.simulator import SimCamera
+
+    return SimCamera(ctx.sim)
+
+
+def _realsense(config: RealSenseConfig, ctx: DeviceContext) -> DepthCamera:
+    from geoservo.hardware.realsense import RealSenseCamera
+
+    timeout = min(REALSENSE_TIMEOUT_MS, float(config.timeout_ms))
+    if ctx.depth_timeout_ms is not None:
+        timeout = min(timeout, ctx.depth_timeout_ms)
+    return RealSenseCamera(replace(config, timeout_ms=max(1, int(timeout))), rs_module=ctx.rs_module)
+
+
+def _replay(config: ReplayConfig, ctx: DeviceContext) -> DepthCamera:
+    from geoservo.hardware.replay import ReplayCamera
+
+    try:
+        return ReplayCamera(list(config.paths), loop=config.loop)
+    except (OSError, FileFormatError, ValueError) as exc:
+        raise DeviceConfigError(f"--camera {config}: {exc}") from exc
+
+
+def _sim_arm(config: SimArmConfig, ctx: DeviceContext) -> Arm:
+    if ctx.sim is None:
+        raise DeviceConfigError("the simulated arm is built with its world (geoservo.pipeline)")
+    from geoservo.sim.simulator import SimArm
+
+    return SimArm(ctx.sim)
+
+
+def _xarm(config: XArmConfig, ctx: DeviceContext) -> Arm:
+    from geoservo.hardware.xarm import XArmBackend
+
+    return XArmBackend(
+        config,
+        ctx.api_factory,
+        safety=ctx.safety,
+        joint_limits=ctx.joint_limits,
+        clock=ctx.clock,
+        sleep=ctx.sleep,
+    )
+
+
+_CAMERAS: dict[type, Callable[[Any, DeviceContext], DepthCamera]] = {
+    SimCameraConfig: _sim_camera,
+    RealSenseConfig: _realsense,
+    ReplayConfig: _replay,
+}
+_ARMS: dict[type, Callable[[Any, DeviceContext], Arm]] = {SimArmConfig: _sim_arm, XArmConfig: _xarm}
+
+
+def make_camera(config: CameraConfig, ctx: DeviceContext | None = None) -> DepthCamera:
+    """The depth camera of ``config``.
+
+    Raises:
+        DeviceConfigError: a sim camera without a simulator, an unreadable replay.
+        MissingExtraError: ``realsense`` without the ``realsense`` extra.
+    """
+    return _CAMERAS[type(config)](config, ctx or DeviceContext())
+
+
+def make_arm(config: ArmConfig, ctx: DeviceContext | None = None) -> Arm:
+    """The arm of ``config`` (the xArm connects on ``connect()`` / ``with``).
+
+    Raises:
+        MissingExtraError: the ``xarm`` extra is not installed (and no ``api_factory``).
+    """
+    return _ARMS[type(config)](config, ctx or DeviceContext())
+
+
+def xarm_config(ip: str | None, *, clear_errors: bool = False, dry_run: bool = False) -> XArmConfig:
+    """The xArm config of the command line's ``--ip``, ``--clear-errors``, ``--dry-run``.
+
+    Raises:
+        DeviceConfigError: no or an invalid ``ip``.
+    """
+    if not ip:
+        raise DeviceConfigError("--arm xarm needs --ip, the control box address (e.g. 192.168.1.185)")
+    try:
+        return XArmConfig(ip=ip, clear_errors=clear_errors, dry_run=dry_run)
+    except ValueError as exc:
+        raise DeviceConfigError(f"--ip: {exc}") from exc
+
+
+__all__ = [
+    "REALSENSE_TIMEOUT_MS",
+    "ArmConfig",
+    "CameraConfig",
+    "DeviceConfigError",
+    "DeviceContext",
+    "ReplayConfig",
+    "SimArmConfig",
+    "SimCameraConfig",
+    "camera_name",
+    "make_arm",
+    "make_camera",
+    "parse_camera",
+    "xarm_config",
+]
