@@ -23,7 +23,7 @@ log = logging.getLogger("geoservo")
 def _cmd_run(args: argparse.Namespace) -> int:
     from geoservo.cli_progress import RunProgress, frames_of
     from geoservo.experiment import run_experiment
-    from geoservo.pipeline import write_outputs
+    from geoservo.pipeline import guard_summary, loop_settings, write_outputs
     from geoservo.results import format_table
     from geoservo.scenario import load_scenario, with_overrides
 
@@ -46,6 +46,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         "interrupted": interrupted,
         "error": None if error is None else f"{type(error).__name__}: {error}",
     }
+    extra.update(guard_summary(result.outcomes, scenario.safety, loop_settings(scenario)))
     content, written = write_outputs(
         out, scenario.name, result.teaching, result.outcomes, extra, figures=not args.no_figures
     )

@@ -284,7 +284,12 @@ class TargetFile:
     safety: dict[str, Any] = field(default_factory=dict)
 
     def target_pose(self) -> SE3:
-        """The pose as an :class:`SE3`, rotation projected onto SO(3) (rounded files)."""
+        """The pose as an :class:`SE3`: as stored when its rotation is orthonormal to 1e-12
+        (a file ``teach`` wrote), else projected onto SO(3) (rounded files)."""
+        try:
+            return SE3.from_matrix(self.pose, atol=1e-12)
+        except ValueError:
+            pass
         try:
             return SE3.from_matrix(self.pose, project=True)
         except ValueError as exc:
