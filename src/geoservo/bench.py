@@ -76,13 +76,12 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
     ours = _median_ms(controller_step, repeats)
     peer = _median_ms(poe_kinematics, repeats)
     rows.append(
-        {
-            "name": "controller step (pinocchio terms + pose law)",
-            "median_ms": ours,
-            "peer": "PoE FK + J_b + damped inverse only, numpy",
-            "peer_median_ms": peer,
-            "ratio": peer / ours,
-        }
+        row(
+            "controller step (pinocchio terms + pose law)",
+            ours,
+            "PoE FK + J_b + damped inverse only, numpy",
+            peer,
+        )
     )
     sim = Simulator()
     sim.reset(q)
@@ -102,25 +101,11 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
     ours = _median_ms(sim_period, repeats)
     peer = _median_ms(physics_only, repeats)
     rows.append(
-        {
-            "name": "simulator servo period (1 ms: state + law + RK4 step)",
-            "median_ms": ours,
-            "peer": "MuJoCo RK4 step alone",
-            "peer_median_ms": peer,
-            "ratio": peer / ours,
-        }
+        row("simulator servo period (1 ms: state + law + RK4 step)", ours, "MuJoCo RK4 step alone", peer)
     )
     n_render = max(5, repeats // 10)
     render = _median_ms(sim.render_depth, n_render)
-    rows.append(
-        {
-            "name": "depth render 640x480 (MuJoCo EGL)",
-            "median_ms": render,
-            "peer": "one 30 Hz camera period",
-            "peer_median_ms": 1e3 / 30,
-            "ratio": (1e3 / 30) / render,
-        }
-    )
+    rows.append(row("depth render 640x480 (MuJoCo EGL)", render, "one 30 Hz camera period", 1e3 / 30))
     period_steps = 33
 
     def camera_period() -> None:
@@ -130,13 +115,12 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
 
     sim_ms = _median_ms(camera_period, max(3, repeats // 40), warmup=1)
     rows.append(
-        {
-            "name": "one camera period of simulation (render + 33 servo periods)",
-            "median_ms": sim_ms,
-            "peer": "real time (33.3 ms)",
-            "peer_median_ms": 1e3 / 30,
-            "ratio": (1e3 / 30) / sim_ms,
-        }
+        row(
+            "one camera period of simulation (render + 33 servo periods)",
+            sim_ms,
+            "real time (33.3 ms)",
+            1e3 / 30,
+        )
     )
     rows.extend(_image_term_rows(sim, scenario, model, target, law, repeats))
     sim.close()
@@ -201,6 +185,18 @@ def _camera_compute_ms(
     return _median_ms(camera_step, max(2 * n_frames, repeats // 4))
 
 
+def row(name: str, ours: float, peer: str, peer_ms: float, **more: Any) -> dict[str, Any]:
+    """One benchmark row: our median against a peer's, with their ratio (> 1: we are faster)."""
+    return {
+        "name": name,
+        "median_ms": ours,
+        "peer": peer,
+        "peer_median_ms": peer_ms,
+        "ratio": peer_ms / ours,
+        **more,
+    }
+
+
 def reference_frame() -> Path | None:
     """``../shared/reference/target_square_hole.npz`` beside the working folder or the source tree."""
     here = Path(__file__).resolve()
@@ -232,22 +228,20 @@ def _image_term_rows(
 
     cold_ms = _median_ms(cold, max(3, n // 3), warmup=1)
     return [
-        {
-            "name": "hybrid control step on a camera frame (every_frame, warm)",
-            "median_ms": ours,
-            "peer": "the paper's loop (300 ms, quoted)",
-            "peer_median_ms": 300.0,
-            "ratio": 300.0 / ours,
-        },
+        row(
+            "hybrid control step on a camera frame (every_frame, warm)",
+            ours,
+            "the paper's loop (300 ms, quoted)",
+            300.0,
+        ),
         _twin_row(scenario, model, law, repeats),
-        {
-            "name": "initial OT solve (mode init: cold, incl. calibration)",
-            "median_ms": cold_ms,
-            "peer": "the paper's loop (300 ms, quoted)",
-            "peer_median_ms": 300.0,
-            "ratio": 300.0 / cold_ms,
-            "iterations": int(np.median(cold_iters)) if cold_iters else 0,
-        },
+        row(
+            "initial OT solve (mode init: cold, incl. calibration)",
+            cold_ms,
+            "the paper's loop (300 ms, quoted)",
+            300.0,
+            iterations=int(np.median(cold_iters)) if cold_iters else 0,
+        ),
     ]
 
 
@@ -276,13 +270,7 @@ def _twin_row(scenario: Any, model: Any, law: Any, repeats: int) -> dict[str, An
         ours = _camera_compute_ms(hybrid, taught, frames, model, target, law, repeats)
     finally:
         sim.close()
-    return {
-        "name": name,
-        "median_ms": ours,
-        "peer": "the paper's loop (300 ms, quoted)",
-        "peer_median_ms": 300.0,
-        "ratio": 300.0 / ours,
-    }
+    return row(name, ours, "the paper's loop (300 ms, quoted)", 300.0)
 
 
 def format_bench(rows: list[dict[str, Any]]) -> str:

@@ -46,9 +46,7 @@ class CameraIntrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(
-                f"camera.width/height must be positive, got {self.width}x{self.height}"
-            )
+            raise ValueError(f"camera.width/height must be positive, got {self.width}x{self.height}")
         if not (self.fx > 0 and self.fy > 0):
             raise ValueError(f"camera.fx/fy must be positive, got fx={self.fx}, fy={self.fy}")
         if not (0 <= self.min_range < self.max_range):
@@ -141,9 +139,7 @@ def depth_to_z16(depth_m: object, depth_scale: float = 0.001) -> NDArray[np.uint
     return np.where(valid, units, 0).astype(np.uint16)
 
 
-def back_project(
-    depth_m: FloatArray, intrinsics: CameraIntrinsics
-) -> tuple[FloatArray, NDArray[np.bool_]]:
+def back_project(depth_m: FloatArray, intrinsics: CameraIntrinsics) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Back-project a depth image to camera-frame 3-D points.
 
     Returns:
@@ -152,9 +148,7 @@ def back_project(
     """
     d = np.asarray(depth_m, dtype=np.float64)
     if d.shape != intrinsics.shape:
-        raise ValueError(
-            f"depth image shape {d.shape} does not match the intrinsics {intrinsics.shape}"
-        )
+        raise ValueError(f"depth image shape {d.shape} does not match the intrinsics {intrinsics.shape}")
     valid = valid_mask(d, intrinsics)
     z = np.where(valid, d, 0.0)
     v, u = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width].astype(np.float64)
@@ -179,6 +173,25 @@ def project(points_cam: FloatArray, intrinsics: CameraIntrinsics) -> FloatArray:
         u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
         v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
     return np.stack([u, v], axis=-1)
+
+
+def in_view(points_cam: FloatArray, intrinsics: CameraIntrinsics, margin: float = 0.0) -> NDArray[np.bool_]:
+    """(N,) which camera-frame points (N, 3) the camera sees: in range along ``z`` and
+    projecting inside the image, grown by ``margin`` px on every side (``-0.5``: the pixel
+    centres' span; ``0.5``: the pixels' outer edges)."""
+    p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    uv = project(p, intrinsics)
+    z = p[:, 2]
+    lo, hi_u, hi_v = -margin, intrinsics.width - 1 + margin, intrinsics.height - 1 + margin
+    with np.errstate(invalid="ignore"):
+        return (
+            (z > intrinsics.min_range)
+            & (z < intrinsics.max_range)
+            & (uv[:, 0] >= lo)
+            & (uv[:, 0] <= hi_u)
+            & (uv[:, 1] >= lo)
+            & (uv[:, 1] <= hi_v)
+        )
 
 
 def warp_depth(depth_m: FloatArray, intrinsics: CameraIntrinsics, T_cam_moved: FloatArray) -> FloatArray:

@@ -114,7 +114,24 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A complete run description."""
+    """A complete run description.
+
+    Attributes:
+        target_q: (6,) taught joint angles, rad (``[target] q``).
+        initial: the initial poses (``[[initial]]``).
+        name: the run's name in the outputs.
+        seed: seeds the simulated sensor noise (a fresh generator per run).
+        controller: ``[controller]`` (with ``[transport]`` in its image settings).
+        run: ``[run]``: stop rule and snapshots.
+        scene: ``[scene]``: the simulated feature.
+        camera: ``[camera]``: intrinsics and hand-eye.
+        plant: ``[plant]``: the simulated arm.
+        model: ``[model]``: the controller's model of it.
+        noise: ``[camera] noise_sigma_at_1m, dropout``: the simulated camera's noise.
+        safety: ``[safety]``; ``None`` when the file has no such table (the real arm then
+            uses the defaults, the simulated arm runs unguarded).
+        source: the file it was read from.
+    """
 
     target_q: tuple[float, ...]
     initial: tuple[InitialPose, ...]
@@ -129,6 +146,10 @@ class Scenario:
     noise: SensorNoise = field(default_factory=SensorNoise)
     safety: SafetyConfig | None = None
     source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.noise, SensorNoise):  # a plain (sigma_at_1m, dropout) pair
+            object.__setattr__(self, "noise", SensorNoise(*self.noise))
 
     def with_initial(self, names: list[str]) -> Scenario:
         """The same scenario restricted to the named initial poses."""

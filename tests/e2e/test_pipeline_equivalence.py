@@ -34,13 +34,14 @@ def _both_doors(tmp_path: Path, scenario_text: str, mode: str, drive: str) -> tu
     q1 = [repr(x) for x in load_scenario(scenario).initial[0].q]
     common = ["--scenario", str(scenario), "--mode", mode, "--drive", drive, "--no-figures", "-q"]
     ran, served, target = tmp_path / "run", tmp_path / "servo", tmp_path / "target.npz"
-    assert main(["run", "--pose", "pose1", "--out", str(ran), *common]) in (0, 1)
+    # 1 s from pose1 (19 cm away) does not converge: exit 1 through both doors
+    assert main(["run", "--pose", "pose1", "--out", str(ran), *common]) == 1
     assert (
         main(["teach", "--arm", "sim", "--camera", "sim", "--scenario", str(scenario), "--out", str(target)])
         == 0
     )
     argv = ["servo", "--arm", "sim", "--camera", "sim", "--target", str(target), "--start", *q1]
-    assert main([*argv, "--name", "pose1", "--out", str(served), *common]) in (0, 1)
+    assert main([*argv, "--name", "pose1", "--out", str(served), *common]) == 1
     return ran, served
 
 
@@ -99,5 +100,5 @@ def test_servo_keeps_the_scenario_mode_unless_told(tmp_path: Path) -> None:
     assert main(["teach", "--scenario", str(scenario), "--out", str(target)]) == 0
     out = tmp_path / "out"
     argv = ["servo", "--target", str(target), "--scenario", str(scenario), "--max-time", "0.2"]
-    main([*argv, "--out", str(out), "--no-figures", "-q"])
+    assert main([*argv, "--out", str(out), "--no-figures", "-q"]) == 1  # 0.2 s: not converged
     assert json.loads((out / "summary.json").read_text())["mode"] == "hybrid"

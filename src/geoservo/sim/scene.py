@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from geoservo.camera_model import CameraIntrinsics
+from geoservo.camera_model import CameraIntrinsics, in_view
 from geoservo.lie import SE3
 from geoservo.robot.model import DEFAULT_ARMATURE, default_urdf_path
 from geoservo.sim.twin import DepthScene, add_twin, view_fraction
@@ -289,19 +289,7 @@ def feature_in_view(
         frac = view_fraction(T_base_cam, T_base_feature, scene.from_depth.mesh, intrinsics)
         return frac >= TWIN_MIN_IN_VIEW, frac
     corners = T_base_feature.apply(scene.plate_corners())
-    in_cam = T_base_cam.inverse().apply(corners)
-    z = in_cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = intrinsics.fx * in_cam[:, 0] / z + intrinsics.cx
-        v = intrinsics.fy * in_cam[:, 1] / z + intrinsics.cy
-    ok = (
-        (z > intrinsics.min_range)
-        & (z < intrinsics.max_range)
-        & (u >= 0)
-        & (u <= intrinsics.width - 1)
-        & (v >= 0)
-        & (v <= intrinsics.height - 1)
-    )
+    ok = in_view(T_base_cam.inverse().apply(corners), intrinsics)
     return bool(ok.all()), float(ok.mean())
 
 

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from geoservo._types import FloatArray
-from geoservo.camera_model import CameraIntrinsics, valid_mask
+from geoservo.camera_model import CameraIntrinsics, back_project_pixels, in_view, valid_mask
 from geoservo.lie import SE3
 
 #: The mesh grid spans at most this many blocks across the image (160 for a 640-wide frame).
@@ -135,12 +135,10 @@ def twin_mesh(
         )
     z = np.where(valid, np.median(np.where(valid[..., None], block, 1.0), axis=2), 0.0)
     i, j = np.nonzero(valid)
-    u = s * j + (s - 1) / 2.0
-    v = s * i + (s - 1) / 2.0
+    u = (s * j + (s - 1) / 2.0).astype(np.float64)
+    v = (s * i + (s - 1) / 2.0).astype(np.float64)
     zz = z[i, j]
-    vertices = np.stack(
-        [(u - intrinsics.cx) / intrinsics.fx * zz, (v - intrinsics.cy) / intrinsics.fy * zz, zz], axis=1
-    )
+    vertices = back_project_pixels(v, u, zz, intrinsics)
     index = np.full((h, w), -1, dtype=np.int64)
     index[i, j] = np.arange(i.size)
     a, b = index[:-1, :-1], index[:-1, 1:]
@@ -183,19 +181,7 @@ def view_fraction(
     T_base_cam: SE3, T_base_feature: SE3, mesh: TwinMesh, intrinsics: CameraIntrinsics
 ) -> float:
     """Fraction of the twin's vertices in front of the camera, within range and inside the image."""
-    p = T_base_cam.inverse().apply(T_base_feature.apply(mesh.vertices))
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = intrinsics.fx * p[:, 0] / z + intrinsics.cx
-        v = intrinsics.fy * p[:, 1] / z + intrinsics.cy
-    ok = (
-        (z > intrinsics.min_range)
-        & (z < intrinsics.max_range)
-        & (u >= -0.5)
-        & (u <= intrinsics.width - 0.5)
-        & (v >= -0.5)
-        & (v <= intrinsics.height - 0.5)
-    )
+    ok = in_view(T_base_cam.inverse().apply(T_base_feature.apply(mesh.vertices)), intrinsics, margin=0.5)
     return float(ok.mean())
 
 
