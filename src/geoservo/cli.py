@@ -102,10 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
     b.set_defaults(func=_cmd_bench)
     from geoservo.cli_live import register as register_live
+    from geoservo.cli_sweep import register as register_sweep
     from geoservo.cli_transport import register as register_transport
 
     register_live(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
     register_transport(sub)  # transport: OT between two recorded depth frames
+    register_sweep(sub)  # sweep: Monte Carlo studies, local processes or a Dask cluster
     return p
 
 

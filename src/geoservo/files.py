@@ -365,6 +365,21 @@ def atomic_savez(path: str | Path, arrays: Mapping[str, Any]) -> Path:
     return out
 
 
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to a temporary file in the same folder, then rename it onto ``path``."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
 def write_target(
     path: str | Path,
     *,
@@ -484,6 +499,7 @@ __all__ = [
     "TargetFile",
     "TargetFileError",
     "atomic_savez",
+    "atomic_write_text",
     "default_intrinsics",
     "load_depth_file",
     "load_target",

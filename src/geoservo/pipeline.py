@@ -95,7 +95,7 @@ class Controller:
 
         target = prepare_target(teaching.depth, self.scenario.camera.intrinsics, c.image.image)
         taught = teaching.T_base_flange if c.traits.taught_prior else None
-        return ImageTerm(c.image, target, self.scenario.camera.T_flange_cam, taught)
+        return ImageTerm(c.image, target, self.scenario.camera.T_flange_cam_calibrated, taught)
 
 
 def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
@@ -213,6 +213,8 @@ class SimulatedDevices:
         q_taught: (6,) joint angles the feature is placed from, rad.
         camera: the depth camera (default the simulated one).
         rs_module: a stand-in ``pyrealsense2`` (tests).
+        sim: a simulator of the same plant and scene to reuse (its renderer too); ``None``:
+            a new one, closed by :meth:`close`.
 
     Raises:
         ScenarioError: the feature (or the recorded scene) is not in view at ``q_taught``.
@@ -225,13 +227,19 @@ class SimulatedDevices:
         q_taught: FloatArray,
         camera: CameraConfig | None = None,
         rs_module: Any = None,
+        sim: Simulator | None = None,
     ) -> None:
         from geoservo.sim.simulator import Simulator
 
         self.scenario = scenario
         self.camera = camera if camera is not None else SimCameraConfig()
         self.rs_module = rs_module
-        self.sim: Simulator = Simulator(scenario.plant, scenario.camera, scenario.scene)
+        self._owns_sim = sim is None
+        if sim is None:
+            sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+        else:  # reused (a sweep worker): same plant and scene, this scenario's camera effects
+            sim.camera = scenario.camera
+        self.sim: Simulator = sim
         try:
             #: the teaching at ``q_taught``: the model's FK and the view rendered there
             self.teaching = teach_in_simulator(self.sim, scenario, model, q_taught)
@@ -239,7 +247,7 @@ class SimulatedDevices:
             self.T_base_feature_now = scenario.scene.feature_offset @ self.teaching.T_base_feature
             self.sim.set_feature_pose(self.T_base_feature_now)
         except BaseException:
-            self.sim.close()
+            self.close()
             raise
 
     @contextmanager
@@ -267,7 +275,9 @@ class SimulatedDevices:
         yield Session(SimArm(sim), camera, SimPacer(sim), lambda: sim.time, np.asarray(start.q).copy())
 
     def close(self) -> None:
-        self.sim.close()
+        """Close the simulator (unless it was given: its owner closes it)."""
+        if self._owns_sim:
+            self.sim.close()
 
 
 @dataclass(frozen=True)
@@ -459,6 +469,7 @@ def _one_run(
 
     guard: GuardedArm | None = None
     loop_arm: Arm = session.arm
+    X = controller.scenario.camera.T_flange_cam_calibrated
     if safety is not None:
         guard = GuardedArm(
             session.arm,
@@ -467,7 +478,7 @@ def _one_run(
             jacobian=lambda q: body_jacobian(model, kin, q),
             forward_kinematics=fk,
             clock=session.clock,
-            points_flange=[[0.0, 0.0, 0.0], list(controller.scenario.camera.T_flange_cam.translation)],
+            points_flange=[[0.0, 0.0, 0.0], list(X.translation)],
             joint_limits=(model.lower_limits, model.upper_limits),
         )
         loop_arm = DecimatedArm(guard, safety.command_rate_hz, session.clock) if session.real else guard

@@ -7,13 +7,12 @@ never leaves a half-written file behind.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from geoservo.files import atomic_savez, atomic_write_text
 from geoservo.servo import RunLog
 
 
@@ -62,18 +61,6 @@ def summary(scenario_name: str, runs: list[RunLog], extra: dict[str, Any] | None
     return out
 
 
-def _atomic_write(path: Path, write: Any, suffix: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _json_safe(value: Any) -> Any:
     """NaN / inf become null (strict JSON has no NaN)."""
     if isinstance(value, dict):
@@ -86,18 +73,13 @@ def _json_safe(value: Any) -> Any:
 
 
 def write_summary(path: Path, content: dict[str, Any]) -> None:
-    def w(tmp: str) -> None:
-        Path(tmp).write_text(json.dumps(_json_safe(content), indent=2, allow_nan=False) + "\n")
-
-    _atomic_write(path, w, ".json")
+    """``summary.json``, strict JSON (NaN / inf as null), written atomically."""
+    atomic_write_text(path, json.dumps(_json_safe(content), indent=2, allow_nan=False) + "\n")
 
 
 def write_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    def w(tmp: str) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
-
-    _atomic_write(path, w, ".npz")
+    """``trajectories.npz`` (compressed), written atomically."""
+    atomic_savez(path, arrays)
 
 
 def format_table(content: dict[str, Any]) -> str:

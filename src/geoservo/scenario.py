@@ -18,7 +18,8 @@ angular_speed``;
 ``[scene] plate_size, hole_size, plate_thickness, plate_distance,
 backing_distance, backing_size, feature_pose, feature_offset, from_depth`` (a recorded depth frame
 whose simulated twin replaces the plate, :mod:`geoservo.sim.twin`);
-``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye``;
+``[camera] width, height, fx, fy, cx, cy, min_range, max_range, hand_eye, hand_eye_error,
+latency_ms, noise_sigma_at_1m, dropout``;
 ``[plant] timestep, integrator, armature, joint_damping, frictionloss, joint_limits,
 payload = { mass, com }``;
 ``[model] armature, mass_scale`` (the controller's model; perturb it here);
@@ -429,7 +430,12 @@ def depth_scene(value: Any, camera: CameraMount, folder: Path) -> DepthScene:
 
 def _camera(t: Mapping[str, Any]) -> CameraMount:
     numeric = ["fx", "fy", "cx", "cy", "min_range", "max_range"]
-    _check_keys(t, {*numeric, "width", "height", "hand_eye", "noise_sigma_at_1m", "dropout"}, "camera")
+    _check_keys(
+        t,
+        {*numeric, "width", "height", "hand_eye", "hand_eye_error", "latency_ms"}
+        | {"noise_sigma_at_1m", "dropout"},
+        "camera",
+    )
     d = CameraIntrinsics()
     kwargs: dict[str, Any] = {}
     for k in ("width", "height"):
@@ -448,10 +454,16 @@ def _camera(t: Mapping[str, Any]) -> CameraMount:
         intr = CameraIntrinsics(**kwargs)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
-    mount = CameraMount(intrinsics=intr)
+    mount: dict[str, Any] = {"intrinsics": intr}
     if "hand_eye" in t:
-        mount = CameraMount(intrinsics=intr, T_flange_cam=_transform(t["hand_eye"], "camera.hand_eye"))
-    return mount
+        mount["T_flange_cam"] = _transform(t["hand_eye"], "camera.hand_eye")
+    if "hand_eye_error" in t:
+        mount["hand_eye_error"] = _transform(t["hand_eye_error"], "camera.hand_eye_error")
+    if "latency_ms" in t:
+        mount["latency_ms"] = _number(t["latency_ms"], "camera.latency_ms", positive=False)
+        if mount["latency_ms"] < 0:
+            raise ScenarioError(f"camera.latency_ms: expected a number >= 0, got {t['latency_ms']!r}")
+    return CameraMount(**mount)
 
 
 def _plant(t: Mapping[str, Any]) -> PlantSettings:

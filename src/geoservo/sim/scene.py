@@ -93,10 +93,28 @@ class CameraMount:
 
     ``T_flange_cam`` is the optical frame (z forward, x right, y down) in the
     flange frame; the default puts the optical axis along the flange z axis.
+
+    Attributes:
+        intrinsics: the pinhole model.
+        T_flange_cam: the true mount (where the simulated camera is).
+        hand_eye_error: ``E``, the calibration error: the controller believes the mount is
+            ``T_flange_cam E`` (:attr:`T_flange_cam_calibrated`); identity by default.
+        latency_ms: the simulated camera delivers the view of the arm's pose this long ago.
     """
 
     intrinsics: CameraIntrinsics = field(default_factory=CameraIntrinsics)
     T_flange_cam: SE3 = field(default_factory=lambda: SE3.from_rt(np.eye(3), [0.0, 0.0, 0.02]))
+    hand_eye_error: SE3 = field(default_factory=SE3.identity)
+    latency_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.latency_ms) and self.latency_ms >= 0):
+            raise ValueError(f"camera.latency_ms must be >= 0, got {self.latency_ms}")
+
+    @property
+    def T_flange_cam_calibrated(self) -> SE3:
+        """The hand-eye transform the controller uses (the true one times the calibration error)."""
+        return self.T_flange_cam @ self.hand_eye_error
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ every physics step: ``qd_des = J_b^+ xi_cmd``, ``tau = bias(q, qd) + M(q) k_v
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable
 
 import mujoco
@@ -70,6 +71,8 @@ class Simulator:
         self._J = np.zeros((6, 6))
         self._jacp = np.zeros((3, 6))
         self._jacr = np.zeros((3, 6))
+        #: (time, qpos) after each step, kept for ``camera.latency_ms`` (a camera that lags)
+        self._history: deque[tuple[float, FloatArray]] = deque()
 
     # ----- state ----------------------------------------------------------
     @property
@@ -87,6 +90,7 @@ class Simulator:
         self.data.qpos[:] = np.asarray(q, dtype=np.float64)
         self.data.qvel[:] = 0.0 if qd is None else np.asarray(qd, dtype=np.float64)
         self.data.ctrl[:] = 0.0
+        self._history.clear()
         self._velocity_cmd = None
         mujoco.mj_forward(self.model, self.data)
 
@@ -174,6 +178,15 @@ class Simulator:
             if self._velocity_cmd is not None:
                 self._velocity_servo()
             mujoco.mj_step(self.model, self.data)
+            if self.camera.latency_ms > 0:
+                self._keep_history()
+
+    def _keep_history(self) -> None:
+        h = self._history
+        h.append((float(self.data.time), self.data.qpos.copy()))
+        horizon = 1e-3 * self.camera.latency_ms + 2 * self.model.opt.timestep
+        while len(h) > 1 and h[1][0] <= self.data.time - horizon:
+            h.popleft()
 
     # ----- camera ---------------------------------------------------------
     def render_depth(self) -> FloatArray:
@@ -189,6 +202,24 @@ class Simulator:
         depth[(depth < intr.min_range) | (depth > intr.max_range)] = 0.0
         self._frame_index += 1
         return depth
+
+    def render_depth_delayed(self) -> FloatArray:
+        """The depth image of the arm's pose ``camera.latency_ms`` ago (the newest kept state
+        at or before then; the current one when nothing older is kept): a camera that lags.
+
+        The state is restored exactly afterwards, so the physics does not see the render.
+        """
+        t = self.data.time - 1e-3 * self.camera.latency_ms
+        past = [qpos for (ts, qpos) in self._history if ts <= t + 1e-12]
+        if self.camera.latency_ms <= 0 or not past:
+            return self.render_depth()
+        now = self.data.qpos.copy()
+        self.data.qpos[:] = past[-1]
+        try:
+            return self.render_depth()
+        finally:
+            self.data.qpos[:] = now
+            mujoco.mj_kinematics(self.model, self.data)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -245,7 +276,7 @@ class SimCamera(Device):
 
     def read_depth(self) -> DepthFrame:
         self._index += 1
-        depth = self.sim.render_depth()
+        depth = self.sim.render_depth_delayed()
         if self.noise is not None:
             depth = self.noise(depth)
         return DepthFrame(self.sim.time, depth, self.intrinsics, self._index)
