@@ -65,7 +65,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from geoservo.bench import format_bench, run_benchmarks
 
-    results = run_benchmarks(repeats=args.repeats, quick=args.quick)
+    if args.sweep is not None:
+        from geoservo.sweep import load_sweep
+        from geoservo.sweep.bench import sweep_benchmarks
+
+        results = sweep_benchmarks(load_sweep(args.sweep), workers=(1, args.workers))
+    else:
+        results = run_benchmarks(repeats=args.repeats, quick=args.quick)
     print(format_bench(results))
     if args.json:
         import json
@@ -100,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=200)
     b.add_argument("--quick", action="store_true", help="fewer repeats")
     b.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
+    b.add_argument(
+        "--sweep",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="instead: the sweep's throughput (1 and N workers)",
+    )
+    b.add_argument("--workers", type=int, default=2, help="with --sweep: the N of the comparison (default 2)")
     b.set_defaults(func=_cmd_bench)
     from geoservo.cli_live import register as register_live
     from geoservo.cli_sweep import register as register_sweep
