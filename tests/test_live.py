@@ -249,6 +249,7 @@ def test_dry_run_sends_no_motion(taught: Path, tmp_path: Path) -> None:
     assert api.velocity == [0.0] * 6 and not api.connected
     s = summary_of(tmp_path / "out")
     assert s["dry_run"] and s["drive"] == "velocity" and s["error"] is None
+    assert s["safety"]["loop_timeout_ms"] == pytest.approx(1000.0)  # --watchdog-periods 100 reached it
     assert s["runs"][0]["steps"] >= 5
 
 

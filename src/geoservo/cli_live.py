@@ -91,19 +91,22 @@ def _add_tool_flags(p: Any) -> None:
     )
 
 
+#: the numeric safety flags: (flag, [safety] key, metavar, help)
+_SAFETY_FLAGS = (
+    ("--max-speed", "linear_speed_limit", "M/S", "flange linear speed limit, m/s"),
+    ("--max-angular-speed", "angular_speed_limit", "RAD/S", "flange angular speed limit, rad/s"),
+    ("--max-joint-speed", "joint_speed_limit", "RAD/S", "per-joint speed limit, rad/s"),
+    ("--max-accel", "linear_accel_limit", "M/S2", "linear acceleration limit, m/s^2"),
+    ("--max-angular-accel", "angular_accel_limit", "RAD/S2", "angular acceleration limit, rad/s^2"),
+    ("--command-rate", "command_rate_hz", "HZ", "rate the xArm is read and commanded at, Hz"),
+    ("--call-timeout", "call_timeout_s", "S", "an SDK call slower than this is a dead link, s"),
+    ("--watchdog-periods", "watchdog_periods", "N", "loop watchdog: command periods without a command"),
+)
+
+
 def _add_safety_flags(p: Any) -> None:
     _add_tool_flags(p)
-    flags = (
-        ("--max-speed", "linear_speed_limit", "M/S", "flange linear speed limit, m/s"),
-        ("--max-angular-speed", "angular_speed_limit", "RAD/S", "flange angular speed limit, rad/s"),
-        ("--max-joint-speed", "joint_speed_limit", "RAD/S", "per-joint speed limit, rad/s"),
-        ("--max-accel", "linear_accel_limit", "M/S2", "linear acceleration limit, m/s^2"),
-        ("--max-angular-accel", "angular_accel_limit", "RAD/S2", "angular acceleration limit, rad/s^2"),
-        ("--command-rate", "command_rate_hz", "HZ", "rate the xArm is read and commanded at, Hz"),
-        ("--call-timeout", "call_timeout_s", "S", "an SDK call slower than this is a dead link, s"),
-        ("--watchdog-periods", "watchdog_periods", "N", "loop watchdog: command periods without a command"),
-    )
-    for flag, key, metavar, text in flags:
+    for flag, key, metavar, text in _SAFETY_FLAGS:
         p.add_argument(
             flag, dest=key, type=float, default=None, metavar=metavar, help=f"{text} (safety.{key})"
         )
@@ -134,17 +137,7 @@ def _safety_flags(args: argparse.Namespace) -> dict[str, Any]:
     if args.workspace is not None:
         out["workspace_lower"] = tuple(args.workspace[:3])
         out["workspace_upper"] = tuple(args.workspace[3:])
-    for key in (
-        "linear_speed_limit",
-        "angular_speed_limit",
-        "joint_speed_limit",
-        "linear_accel_limit",
-        "angular_accel_limit",
-        "command_rate_hz",
-        "call_timeout_s",
-        "collision_sensitivity",
-        "reduced_mode",
-    ):
+    for key in (*(k for _, k, _, _ in _SAFETY_FLAGS), "collision_sensitivity", "reduced_mode"):
         if hasattr(args, key):
             out[key] = getattr(args, key)
     return out
