@@ -116,7 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--out", type=Path, default=Path("runs/paper"), help="output folder")
     r.add_argument("--pose", action="append", help="run only this initial pose (repeatable)")
-    r.add_argument("--mode", choices=["pose", "hybrid", "image"], help="override controller.mode")
+    r.add_argument(
+        "--mode",
+        choices=["pose", "hybrid", "image", "pbvs", "ibvs", "dense_depth"],
+        help="override controller.mode",
+    )
     r.add_argument("--drive", choices=["torque", "velocity"], help="override controller.drive")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from geoservo._types import FloatArray
+from geoservo.baselines import build_classical, sim_teaching_view
 from geoservo.control.servo_law import ServoLaw
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmModel, forward_kinematics
@@ -85,7 +86,7 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
 def build_image_term(scenario: Scenario, target_depth: FloatArray, taught: SE3) -> ImageTerm | None:
     """The image term of modes hybrid and image (None in pose mode), taught on ``target_depth``."""
     c = scenario.controller
-    if c.mode == "pose":
+    if c.mode not in ("hybrid", "image"):
         return None
     from geoservo.image_term import ImageServoSettings, ImageTerm
     from geoservo.scenario import image_settings
@@ -185,6 +186,7 @@ def run_experiment(
         law = build_law(scenario, model)
         settings = loop_settings(scenario)
         noise = sensor_noise(scenario)
+        taught_view, truth = sim_teaching_view(sim, scenario, teaching)
         runs = []
         for pose in scenario.initial:
             sim.reset(np.asarray(pose.q))
@@ -195,6 +197,7 @@ def run_experiment(
                 log.warning("%s: the feature is not in view at the initial pose", pose.name)
             arm, camera, pacer = SimArm(sim), SimCamera(sim, noise=noise), SimPacer(sim)
             image_term = build_image_term(scenario, teaching.depth, teaching.T_base_flange)
+            frame_law = build_classical(scenario, taught_view, truth)
             with arm:
                 cb = None
                 if on_frame is not None:
@@ -214,6 +217,7 @@ def run_experiment(
                         settings,
                         on_frame=cb,
                         image_term=image_term,
+                        frame_law=frame_law,
                     )
                 )
         return ExperimentResult(scenario, teaching, runs)

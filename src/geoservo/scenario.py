@@ -12,6 +12,8 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 ``name``, ``seed``; ``[target] q``; ``[[initial]] name, q``;
 ``[controller] mode, drive, Kp, KR, Kd, Ki, servo_rate_hz, camera_rate_hz`` and
 ``[controller.limits] joint_speed, linear_speed, angular_speed``;
+``[controller.classical] gain, interaction, corners, pose, dense_stride, dense_smoothing_px,
+dense_max_jump`` (modes pbvs, ibvs, dense_depth);
 ``[controller.integral] radius, radius_rotation_deg, limit_force, limit_moment, speed,
 angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
@@ -40,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics
+from geoservo.control.classical import ClassicalSettings, classical_settings
 from geoservo.control.gains import Gains
 from geoservo.control.integral import IntegralSettings
 from geoservo.control.servo_law import SpeedLimits
@@ -49,7 +52,7 @@ from geoservo.robot.model import ArmParameters
 from geoservo.sim.scene import CameraMount, PlantSettings, SceneSettings
 from geoservo.sim.twin import DepthScene
 
-MODES = ("pose", "hybrid", "image")
+MODES = ("pose", "hybrid", "image", "pbvs", "ibvs", "dense_depth")
 OT_UPDATES = ("every_frame", "init")
 
 
@@ -84,6 +87,7 @@ class ControllerSettings:
     target_rate_translation: float = 0.05
     target_rate_rotation_deg: float = 5.0
     integral: IntegralSettings = field(default_factory=IntegralSettings)
+    classical: ClassicalSettings = field(default_factory=ClassicalSettings)
 
     @property
     def servo_rate(self) -> float:
@@ -230,6 +234,7 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             "trust_rotation_deg",
             "target_rate_translation",
             "target_rate_rotation_deg",
+            "classical",
         },
         "controller",
     )
@@ -281,7 +286,16 @@ def _controller(t: Mapping[str, Any]) -> ControllerSettings:
             )
         },
         integral=integral,
+        classical=_classical(_table(t, "classical", w)),
     )
+
+
+def _classical(t: Mapping[str, Any]) -> ClassicalSettings:
+    """``[controller.classical]``: the baselines' settings (:mod:`geoservo.control.classical`)."""
+    try:
+        return classical_settings(t)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:

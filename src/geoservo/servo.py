@@ -28,9 +28,10 @@ from geoservo.dynamics.port_hamiltonian import hamiltonian
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
 from geoservo.lie import SE3
 from geoservo.metrics import PoseDistance, pose_distance
-from geoservo.robot.model import ArmModel, compute_terms, potential_energy
+from geoservo.robot.model import ArmModel, ArmTerms, compute_terms, potential_energy
 
 if TYPE_CHECKING:
+    from geoservo.camera_model import CameraIntrinsics
     from geoservo.image_term import ImageTerm
 
 log = logging.getLogger(__name__)
@@ -121,6 +122,17 @@ class RunLog:
         return float(np.asarray(self.rows[key][-1]))
 
 
+class FrameLaw(Protocol):
+    """A law that makes the velocity-drive command itself (the classical baselines,
+    :mod:`geoservo.baselines`): features on each camera frame, a command each servo step."""
+
+    def on_frame(self, depth_m: FloatArray, intrinsics: CameraIntrinsics, T_base_flange: SE3) -> None: ...
+
+    def command(self, terms: ArmTerms) -> Command: ...
+
+    def rows(self) -> dict[str, float]: ...
+
+
 def _send(arm: Arm, cmd: Command) -> None:
     if cmd.drive == "torque":
         arm.send_joint_torque(cmd.tau)
@@ -144,6 +156,7 @@ def run_servo(
     settings: LoopSettings,
     on_frame: Callable[[int, RunLog], None] | None = None,
     image_term: ImageTerm | None = None,
+    frame_law: FrameLaw | None = None,
 ) -> RunLog:
     """Servo the arm to ``target`` (Algorithm 1); returns the recorded trajectory.
 
@@ -154,9 +167,16 @@ def run_servo(
     motion still to make towards the image-estimated target is within the
     position and rotation tolerances.
 
+    With a ``frame_law`` (modes pbvs, ibvs, dense_depth; not with an image term) the
+    command is its own: ``frame_law.on_frame`` on each camera frame, ``frame_law.command``
+    each servo step instead of ``law.step``; the rows are recorded as in pose mode (the
+    wrenches zero, ``H_d`` NaN) plus ``frame_law.rows()``, and the stop rule is pose mode's.
+
     The arm must already be connected. On any exception the arm is stopped
     before the exception propagates.
     """
+    if frame_law is not None and image_term is not None:
+        raise ValueError("run_servo: pass an image term or a frame law, not both")
     data = model.create_data()
     run = RunLog(name)
     law_state = LawState()
@@ -185,7 +205,12 @@ def run_servo(
                     info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
                 injected += image_term.advance(terms.T_base_flange, dt, law.gains)
                 u_dc = image_term.wrench(terms, law.gains)
-            cmd, law_state = law.step(terms, target, law_state, u_dc, _target_in_use(image_term))
+            if frame_law is not None:
+                if on_camera and last_frame is not None:
+                    frame_law.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                cmd = frame_law.command(terms)
+            else:
+                cmd, law_state = law.step(terms, target, law_state, u_dc, _target_in_use(image_term))
             if on_camera:
                 wall_end = time.perf_counter()
                 loop_ms = 1e3 * (wall_end - wall0)
@@ -221,6 +246,8 @@ def run_servo(
                     read_ms=1e3 * (wall_read - wall0),
                     compute_ms=1e3 * (wall_end - wall_read),
                 )
+                if frame_law is not None:
+                    run.append(**frame_law.rows())
                 remaining = None
                 if image_term is not None:
                     assert info is not None

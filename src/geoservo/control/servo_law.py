@@ -297,12 +297,21 @@ class ServoLaw:
         return cmd, LawState(twist, Mt)
 
     def _speed_scale(self, xi: FloatArray, J_inv: FloatArray) -> float:
-        lim = self.limits
-        qd = J_inv @ xi
-        ratios = [
-            float(np.abs(qd).max()) / lim.joint_speed,
-            float(np.linalg.norm(xi[:3])) / lim.linear_speed,
-            float(np.linalg.norm(xi[3:])) / lim.angular_speed,
-        ]
-        worst = max(ratios)
-        return 1.0 if worst <= 1.0 else 1.0 / worst
+        return speed_scale(xi, J_inv, self.limits)
+
+
+def speed_scale(xi: FloatArray, J_inv: FloatArray, limits: SpeedLimits) -> float:
+    """The factor in (0, 1] that brings a twist within the velocity drive's limits.
+
+    Scaling ``xi`` (6,) (flange body twist, m/s and rad/s) by it keeps every joint speed
+    ``|J_b^-1 xi|`` (``J_inv`` (6, 6)) and the linear and angular speeds within ``limits``;
+    uniform, so the direction of the twist is kept. 1 when already within them.
+    """
+    qd = J_inv @ xi
+    ratios = [
+        float(np.abs(qd).max()) / limits.joint_speed,
+        float(np.linalg.norm(xi[:3])) / limits.linear_speed,
+        float(np.linalg.norm(xi[3:])) / limits.angular_speed,
+    ]
+    worst = max(ratios)
+    return 1.0 if worst <= 1.0 else 1.0 / worst

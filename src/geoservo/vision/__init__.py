@@ -1,0 +1,1 @@
+"""Feature detection in depth images (the classical baselines' features)."""
