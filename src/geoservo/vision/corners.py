@@ -4,9 +4,9 @@ Pure numpy / scipy, no OpenCV. The square-hole feature (:mod:`geoservo.sim.scene
 plate seen at some depth with a square through-hole; whatever lies behind the hole (the
 backing wall, a far room, or no reading at all) is farther than the plate or invalid.
 
-1. **Surfaces.** Valid pixels are joined to their 4-neighbours when their depths differ
-   by at most ``max_step`` (m, plus ``relative_step`` of the depth): the connected
-   surfaces of the image.
+1. **Surfaces.** Valid pixels are joined to their 4-neighbours unless their depths differ
+   by more than ``max_step`` (m, plus ``relative_step`` of the depth), in which case both
+   are cut out: the connected surfaces of the image.
 2. **Hole.** For each of the largest surfaces (nearest first among those of similar size),
    the regions it encloses (``binary_fill_holes``, regions touching the image border are
    not enclosed) are candidate holes; the largest enclosed region wins (with a ``prior``
@@ -94,36 +94,33 @@ class HoleCorners:
 def _surfaces(
     depth: FloatArray, valid: NDArray[np.bool_], s: CornerSettings
 ) -> tuple[NDArray[np.int64], int]:
-    """Connected surfaces: labels (H, W), 0 for invalid pixels, and their count."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    """Connected surfaces: labels (H, W) 1..n by decreasing size, 0 for invalid pixels.
 
-    H, W = depth.shape
-    idx = np.arange(H * W).reshape(H, W)
-    rows, cols = [], []
-    for a, b, da, db in (
-        (idx[:, :-1], idx[:, 1:], depth[:, :-1], depth[:, 1:]),
-        (idx[:-1, :], idx[1:, :], depth[:-1, :], depth[1:, :]),
-    ):
-        va = valid.reshape(-1)[a]
-        vb = valid.reshape(-1)[b]
-        tol = s.max_step + s.relative_step * np.minimum(da, db)
-        ok = va & vb & (np.abs(da - db) <= tol)
-        rows.append(a[ok])
-        cols.append(b[ok])
-    r = np.concatenate(rows)
-    c = np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(H * W, H * W))
-    n, lab = connected_components(graph, directed=False)
-    lab = lab.reshape(H, W)
-    # relabel: valid components 1..k by size, invalid pixels 0
-    labels = np.zeros((H, W), dtype=np.int64)
-    ids, counts = np.unique(lab[valid], return_counts=True)
-    order = ids[np.argsort(-counts, kind="stable")]
-    remap = np.zeros(n, dtype=np.int64)
-    remap[order] = np.arange(1, order.size + 1)
-    labels[valid] = remap[lab[valid]]
-    return labels, int(order.size)
+    Both pixels of a depth step larger than the tolerance are cut out (a one-pixel seam on
+    either side of every discontinuity, so a boundary stays centred), then the rest is
+    labelled 4-connected.
+    """
+    from scipy import ndimage
+
+    keep = valid.copy()
+    for axis in (0, 1):
+        a = np.take(depth, range(depth.shape[axis] - 1), axis=axis)
+        b = np.take(depth, range(1, depth.shape[axis]), axis=axis)
+        va = np.take(valid, range(depth.shape[axis] - 1), axis=axis)
+        vb = np.take(valid, range(1, depth.shape[axis]), axis=axis)
+        step = va & vb & (np.abs(a - b) > s.max_step + s.relative_step * np.minimum(a, b))
+        pad_lo = [(0, 0), (0, 0)]
+        pad_hi = [(0, 0), (0, 0)]
+        pad_lo[axis], pad_hi[axis] = (0, 1), (1, 0)
+        keep &= ~np.pad(step, pad_lo) & ~np.pad(step, pad_hi)
+    lab, n = ndimage.label(keep)
+    if n == 0:
+        return np.zeros(depth.shape, dtype=np.int64), 0
+    counts = np.bincount(lab.reshape(-1))[1:]
+    order = np.argsort(-counts, kind="stable")
+    remap = np.zeros(n + 1, dtype=np.int64)
+    remap[order + 1] = np.arange(1, n + 1)
+    return remap[lab], int(n)
 
 
 def _polygon_mask(poly: FloatArray, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -303,6 +300,23 @@ def detect_hole_corners(
     d = np.asarray(depth_m, dtype=np.float64)
     if d.shape != intrinsics.shape:
         raise ValueError(f"depth image shape {d.shape} does not match the intrinsics {intrinsics.shape}")
+    if prior is not None:
+        # a tracker's search: only the window around the grown prior (and its plate ring)
+        grown = _grow(np.asarray(prior, dtype=np.float64), s.prior_margin + s.ring_px + 2)
+        lo = np.clip(np.floor(grown.min(axis=0)).astype(int), 0, None)
+        hi = np.minimum(np.ceil(grown.max(axis=0)).astype(int) + 1, [intrinsics.width, intrinsics.height])
+        if np.all(hi - lo >= 8) and (lo.any() or np.any(hi < [intrinsics.width, intrinsics.height])):
+            from dataclasses import replace
+
+            sub = replace(
+                intrinsics,
+                width=int(hi[0] - lo[0]),
+                height=int(hi[1] - lo[1]),
+                cx=intrinsics.cx - lo[0],
+                cy=intrinsics.cy - lo[1],
+            )
+            c = detect_hole_corners(d[lo[1] : hi[1], lo[0] : hi[0]], sub, np.asarray(prior) - lo, s)
+            return HoleCorners(c.pixels + lo, c.depth, c.edge_pixels, c.rms_px)
     valid = valid_mask(d, intrinsics)
     labels, n = _surfaces(np.where(valid, d, 0.0), valid, s)
     if n == 0:
