@@ -95,7 +95,10 @@ class ClassicalSettings:
         dense_smoothing_px: dense depth: Gaussian blur (pixels, standard deviation) of both
             depth maps before the error and the gradients (0: none).
         dense_max_jump: dense depth: a pixel whose 3x3 neighbourhood spans more than this
-            depth (m) is left out (its gradient is not a derivative).
+            depth (m) is left out, with the blur's reach around it (its raw gradient is not a
+            derivative); ``inf`` (the default) keeps the blurred discontinuities. The square-hole
+            scene is two parallel planes: without its edges a depth map only fixes the distance
+            and the two tilts, not the in-plane translation or the rotation about the normal.
     """
 
     gain: float = 1.0
@@ -103,8 +106,8 @@ class ClassicalSettings:
     corners: str = "detected"
     pose: str = "fk"
     dense_stride: int = 4
-    dense_smoothing_px: float = 2.0
-    dense_max_jump: float = 0.05
+    dense_smoothing_px: float = 4.0
+    dense_max_jump: float = float("inf")
 
     def __post_init__(self) -> None:
         w = "controller.classical."
@@ -123,7 +126,7 @@ class ClassicalSettings:
             raise ValueError(
                 f"{w}dense_smoothing_px: expected a number >= 0 (pixels), got {self.dense_smoothing_px!r}"
             )
-        if not (np.isfinite(self.dense_max_jump) and self.dense_max_jump > 0):
+        if not self.dense_max_jump > 0:  # inf: keep the (blurred) discontinuities
             raise ValueError(
                 f"{w}dense_max_jump: expected a positive number (m), got {self.dense_max_jump!r}"
             )
@@ -275,8 +278,8 @@ def depth_feature(
     depth_m: FloatArray,
     intrinsics: CameraIntrinsics,
     stride: int = 4,
-    smoothing_px: float = 2.0,
-    max_jump: float = 0.05,
+    smoothing_px: float = 4.0,
+    max_jump: float = float("inf"),
 ) -> DepthFeature:
     """Sample a depth map as the dense feature of Teulière & Marchand's law.
 
@@ -309,12 +312,14 @@ def depth_feature(
     else:
         zs = z
     gv, gu = np.gradient(zs)
-    hi = ndimage.maximum_filter(np.where(valid, d, -np.inf), size=3)
-    lo = ndimage.minimum_filter(np.where(valid, d, np.inf), size=3)
-    usable = ndimage.minimum_filter(valid, size=3) & (hi - lo <= max_jump)
-    if smoothing_px > 0:  # the blur spreads a discontinuity over ~2 sigma: keep clear of it
-        r = int(np.ceil(2 * smoothing_px))
-        usable &= ndimage.minimum_filter(usable, size=2 * r + 1)
+    usable = ndimage.minimum_filter(valid, size=3)
+    if np.isfinite(max_jump):
+        hi = ndimage.maximum_filter(np.where(valid, d, -np.inf), size=3)
+        lo = ndimage.minimum_filter(np.where(valid, d, np.inf), size=3)
+        usable &= hi - lo <= max_jump
+        if smoothing_px > 0:  # the blur spreads a discontinuity over ~2 sigma: keep clear of it
+            r = int(np.ceil(2 * smoothing_px))
+            usable &= ndimage.minimum_filter(usable, size=2 * r + 1)
     H, W = d.shape
     v, u = np.mgrid[0:H:stride, 0:W:stride].astype(np.float64)
     s = (slice(0, H, stride), slice(0, W, stride))

@@ -7,10 +7,11 @@ backing wall, a far room, or no reading at all) is farther than the plate or inv
 1. **Surfaces.** Valid pixels are joined to their 4-neighbours unless their depths differ
    by more than ``max_step`` (m, plus ``relative_step`` of the depth), in which case both
    are cut out: the connected surfaces of the image.
-2. **Hole.** For each of the largest surfaces (nearest first among those of similar size),
-   the regions it encloses (``binary_fill_holes``, regions touching the image border are
-   not enclosed) are candidate holes; the largest enclosed region wins (with a ``prior``
-   quadrilateral, only its part inside the prior grown by ``prior_margin`` px counts).
+2. **Hole.** For each of the largest surfaces (the plate candidates), the regions it
+   encloses (``binary_fill_holes``: regions touching the image border are not enclosed)
+   are candidate holes; the largest whose valid pixels lie behind that surface wins.
+   With a ``prior`` quadrilateral (tracking), only a window around it is searched and the
+   candidates are what is not that surface inside the prior grown by ``prior_margin`` px.
 3. **Edges.** The edge pixels are the hole's pixels with a 4-neighbour on the plate and the
    plate's with a 4-neighbour in the hole (the boundary lies half-way between them).
 4. **Quadrilateral.** An initial quadrilateral (the prior, or the convex hull's
@@ -121,6 +122,21 @@ def _surfaces(
     remap = np.zeros(n + 1, dtype=np.int64)
     remap[order + 1] = np.arange(1, n + 1)
     return remap[lab], int(n)
+
+
+def _fill_speckle(depth: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Isolated invalid pixels (at least 5 of their 8 neighbours valid: RealSense speckle, the
+    gaps a forward warp leaves) take the mean of their valid neighbours; zeros elsewhere."""
+    from scipy import ndimage
+
+    k = np.ones((3, 3))
+    z = np.where(valid, depth, 0.0)
+    count = ndimage.convolve(valid.astype(np.float64), k, mode="constant")
+    total = ndimage.convolve(z, k, mode="constant")
+    fill = ~valid & (count >= 5)
+    out = z.copy()
+    out[fill] = total[fill] / count[fill]
+    return out, valid | fill
 
 
 def _polygon_mask(poly: FloatArray, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -317,17 +333,16 @@ def detect_hole_corners(
             )
             c = detect_hole_corners(d[lo[1] : hi[1], lo[0] : hi[0]], sub, np.asarray(prior) - lo, s)
             return HoleCorners(c.pixels + lo, c.depth, c.edge_pixels, c.rms_px)
-    valid = valid_mask(d, intrinsics)
-    labels, n = _surfaces(np.where(valid, d, 0.0), valid, s)
+    d, valid = _fill_speckle(d, valid_mask(d, intrinsics))
+    labels, n = _surfaces(d, valid, s)
     if n == 0:
         raise CornersNotFoundError("the depth image has no valid pixel")
     bound = None if prior is None else _polygon_mask(_grow(np.asarray(prior, float), s.prior_margin), d.shape)
     best: tuple[int, int, NDArray[np.bool_]] | None = None
     for k in range(1, min(n, s.candidates) + 1):
         plate = labels == k
-        enclosed = ndimage.binary_fill_holes(plate) & ~plate
-        if bound is not None:
-            enclosed &= bound
+        # tracking: what is not plate inside the grown prior; else what the plate encloses
+        enclosed = ndimage.binary_fill_holes(plate) & ~plate if bound is None else bound & ~plate
         lab, m = ndimage.label(enclosed)
         if m == 0:
             continue
