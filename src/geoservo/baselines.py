@@ -102,6 +102,7 @@ class ClassicalLaw:
         self.v_cam = np.zeros(6)
         self.error = float("nan")
         self.features = 0
+        self.saturated = False
 
     def on_frame(self, depth_m: FloatArray, intrinsics: CameraIntrinsics, T_base_flange: SE3) -> None:
         """Measure the features on a camera frame and update the held twist."""
@@ -113,13 +114,20 @@ class ClassicalLaw:
     def command(self, terms: ArmTerms) -> Command:
         """The velocity-drive command (flange body twist, speed-limited) at this servo step."""
         xi = camera_to_flange_twist(self.camera_twist(terms), self.T_flange_cam)
-        return _command(xi, terms, self.limits)
+        cmd = _command(xi, terms, self.limits)
+        self.saturated = cmd.saturated
+        return cmd
 
     def rows(self) -> dict[str, float]:
         """Per-frame values the servo loop records: ``classical_error`` (the law's error:
-        PBVS ``|e|`` in m+rad, IBVS RMS corner error in px, dense depth RMS of ``Z - Z*`` in m)
-        and ``classical_features`` (corners or pixels used)."""
-        return {"classical_error": self.error, "classical_features": float(self.features)}
+        PBVS ``|e|`` in m+rad, IBVS RMS corner error in px, dense depth RMS of ``Z - Z*`` in m),
+        ``classical_features`` (corners or pixels used) and ``classical_saturated`` (1 when
+        this step's command was scaled to a speed limit)."""
+        return {
+            "classical_error": self.error,
+            "classical_features": float(self.features),
+            "classical_saturated": float(self.saturated),
+        }
 
 
 class PBVSLaw(ClassicalLaw):

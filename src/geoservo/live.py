@@ -72,6 +72,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from geoservo._types import FloatArray
+from geoservo.baselines import TaughtView, build_classical
 from geoservo.camera_model import Z16_SATURATED, CameraIntrinsics, depth_to_metres
 from geoservo.experiment import build_image_term, build_law, loop_settings, place_feature
 from geoservo.hardware.errors import RecordingError
@@ -859,6 +860,7 @@ def servo_live(
     safety = resolve_safety(scenario, target_file, opts.safety)
     model = ArmModel.build(scenario.model)
     law = build_law(scenario, model)
+    frame_law = build_classical(scenario, TaughtView(target, target_file.depth_m))  # pbvs, ibvs, dense_depth
     settings = loop_settings(scenario)
     recorder = Recorder(opts.record) if opts.record is not None else None
 
@@ -984,6 +986,7 @@ def servo_live(
                     settings,
                     on_frame=on_frame,
                     image_term=build_image_term(scenario, target_file.depth_m, target),
+                    frame_law=frame_law,
                 )
         except KeyboardInterrupt as exc:
             interrupted = True
