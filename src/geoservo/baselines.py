@@ -52,7 +52,7 @@ from geoservo.control.classical import (
     pbvs_twist,
 )
 from geoservo.control.servo_law import Command, SpeedLimits, speed_scale
-from geoservo.lie import SE3
+from geoservo.lie import SE3, SO3
 from geoservo.robot.model import ArmTerms
 from geoservo.vision.corners import CornersNotFoundError, detect_hole_corners, match_order
 
@@ -118,6 +118,10 @@ class ClassicalLaw:
         self.saturated = cmd.saturated
         return cmd
 
+    def remaining(self, T_base_flange: SE3) -> tuple[float, float] | None:
+        """None: the loop's stop rule is pose mode's (the taught pose); see :class:`PBVSLaw`."""
+        return None
+
     def rows(self) -> dict[str, float]:
         """Per-frame values the servo loop records: ``classical_error`` (the law's error:
         PBVS ``|e|`` in m+rad, IBVS RMS corner error in px, dense depth RMS of ``Z - Z*`` in m),
@@ -168,6 +172,16 @@ class PBVSLaw(ClassicalLaw):
         if err.converged and np.all(np.isfinite(err.F.matrix)):
             self._potentials = err.potentials
             self.target_cam = T_base_cam @ err.F.inverse()
+
+    def remaining(self, T_base_flange: SE3) -> tuple[float, float] | None:
+        """With the image estimate: (m, rad) from the flange to the flange target it implies
+        (``inf`` before the first estimate), so the run stops on the image's target; with FK None."""
+        if self.image is None:
+            return None
+        if self._potentials is None:
+            return float("inf"), float("inf")
+        rel = T_base_flange.inverse() @ self.target_cam @ self.T_flange_cam.inverse()
+        return float(np.linalg.norm(rel.translation)), SO3(rel.rotation).angle()
 
     def camera_twist(self, terms: ArmTerms) -> FloatArray:
         rel = self.target_cam.inverse() @ terms.T_base_flange @ self.T_flange_cam

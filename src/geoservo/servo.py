@@ -132,6 +132,10 @@ class FrameLaw(Protocol):
 
     def rows(self) -> dict[str, float]: ...
 
+    def remaining(self, T_base_flange: SE3) -> tuple[float, float] | None:
+        """(m, rad) still to go to the law's own target estimate; None: the taught pose's rule."""
+        ...
+
 
 def _send(arm: Arm, cmd: Command) -> None:
     if cmd.drive == "torque":
@@ -170,7 +174,9 @@ def run_servo(
     With a ``frame_law`` (modes pbvs, ibvs, dense_depth; not with an image term) the
     command is its own: ``frame_law.on_frame`` on each camera frame, ``frame_law.command``
     each servo step instead of ``law.step``; the rows are recorded as in pose mode (the
-    wrenches zero, ``H_d`` NaN) plus ``frame_law.rows()``, and the stop rule is pose mode's.
+    wrenches zero, ``H_d`` NaN) plus ``frame_law.rows()``, and the stop rule is pose mode's,
+    unless the law servoes to its own image estimate (PBVS on ``F``: ``frame_law.remaining``
+    not None), which then stops like the image modes.
 
     The arm must already be connected. On any exception the arm is stopped
     before the exception propagates.
@@ -246,9 +252,12 @@ def run_servo(
                     read_ms=1e3 * (wall_read - wall0),
                     compute_ms=1e3 * (wall_end - wall_read),
                 )
+                remaining = None
                 if frame_law is not None:
                     run.append(**frame_law.rows())
-                remaining = None
+                    remaining = frame_law.remaining(terms.T_base_flange)
+                    if remaining is not None:
+                        run.append(remaining_position=remaining[0], remaining_rotation=remaining[1])
                 if image_term is not None:
                     assert info is not None
                     remaining = image_term.remaining(terms.T_base_flange)
@@ -272,7 +281,7 @@ def run_servo(
                     on_frame(frame_index, run)
                 frame_index += 1
                 next_frame += frame_period
-                if image_term is None and settings.converged(dist):
+                if image_term is None and remaining is None and settings.converged(dist):
                     run.converged = True
                     break
                 if (

@@ -120,3 +120,29 @@ def test_dense_depth_residual_falls_near_the_target() -> None:
     assert e[0] > 0.05 and e[-1] < 0.1 * e[0]
     assert pos[-1] < 0.2 * pos[0] and rot[-1] < 0.1 * rot[0]
     assert np.asarray(run.rows["classical_features"]).min() > 10_000
+
+
+def test_pbvs_on_the_image_estimate_follows_the_moved_feature() -> None:
+    """pose = "image": c*T_c is the image term's F. The disturbance scenario moves the
+    feature 3.7 cm after teaching; from the taught pose PBVS servoes onto the moved feature
+    (measured 0.44 mm, 0.027 deg in 4.5 s) and stops on the image's target, not the taught pose."""
+    from geoservo.lie import SE3, SO3
+
+    s = load_scenario("disturbance")
+    c = replace(s.controller, mode="pbvs", drive="velocity", classical=ClassicalSettings(pose="image"))
+    s = replace(
+        s,
+        initial=(InitialPose("taught", s.target_q),),
+        controller=c,
+        run=replace(s.run, max_time=15.0, snapshot_steps=(0,)),
+    )
+    result = run_experiment(s)
+    run = result.runs[0]
+    assert run.converged
+    rel = SE3(np.asarray(run.rows["T_base_flange"][-1])).inverse() @ (
+        s.scene.feature_offset @ result.teaching.T_base_flange
+    )
+    assert np.linalg.norm(rel.translation) < 2e-3
+    assert np.degrees(SO3(rel.rotation).angle()) < 0.5
+    assert run.last("position_error") > 0.03  # away from the taught pose
+    assert run.last("remaining_position") < s.run.tol_position
