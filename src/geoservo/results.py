@@ -27,7 +27,9 @@ def run_summary(run: RunLog) -> dict[str, Any]:
     """The ``summary.json`` entry of one run.
 
     Errors are to the taught pose ``g*``; with the image term the errors to the
-    image-estimated target (``final_image_*``) and the OT timing are added.
+    image-estimated target (``final_image_*``) and the OT timing are added; for the classical
+    baselines the law's own final error (``final_classical_error``, :mod:`geoservo.baselines`)
+    and, for PBVS on the image estimate, ``final_image_*``.
     """
     loop = np.asarray(run.rows.get("loop_ms", [np.nan]), dtype=float)
     out: dict[str, Any] = {
@@ -46,12 +48,15 @@ def run_summary(run: RunLog) -> dict[str, Any]:
         "min_sigma_J_b": float(np.min(np.asarray(run.rows.get("sigma_min", [np.nan])))),
     }
     if "remaining_position" in run.rows:
-        ot = np.asarray(run.rows["ot_ms"], dtype=float)
-        ran = ot[ot > 0]
         out["final_image_position_error_m"] = run.last("remaining_position")
         out["final_image_rotation_error_rad"] = run.last("remaining_rotation")
+    if "ot_ms" in run.rows:
+        ot = np.asarray(run.rows["ot_ms"], dtype=float)
+        ran = ot[ot > 0]
         out["ot_ms_median"] = float(np.median(ran)) if ran.size else 0.0
         out["ot_iterations_median"] = float(np.median(np.asarray(run.rows["ot_iterations"])))
+    if "classical_error" in run.rows:  # the baselines (geoservo.baselines): the law's own error
+        out["final_classical_error"] = run.last("classical_error")
     return out
 
 
@@ -118,7 +123,7 @@ def format_table(content: dict[str, Any]) -> str:
             line += (
                 f" {1e3 * r['final_image_position_error_m']:>8.3f}"
                 f" {np.degrees(r['final_image_rotation_error_rad']):>8.4f}"
-                f" {r['ot_ms_median']:>7.1f}"
+                f" {r.get('ot_ms_median', float('nan')):>7.1f}"
             )
         lines.append(line)
     if image:

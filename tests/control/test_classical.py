@@ -306,3 +306,21 @@ def test_command_keeps_the_speed_limits_and_the_direction() -> None:
     small = near.command(terms)
     assert not small.saturated
     np.testing.assert_allclose(small.twist, camera_to_flange_twist(near.camera_twist(terms), X))
+
+
+def test_summary_of_a_baseline_run_has_the_law_error_and_no_ot_keys() -> None:
+    """results.run_summary on the rows a frame law records (PBVS on F: remaining_* but no OT)."""
+    from geoservo.results import format_table, run_summary, summary
+    from geoservo.servo import RunLog
+
+    run = RunLog("p")
+    for k in range(3):
+        run.append(
+            t=0.1 * k, position_error=0.01 / (k + 1), rotation_error=0.02, geodesic=0.1, loop_ms=5.0,
+            classical_error=0.5 / (k + 1), remaining_position=0.002, remaining_rotation=0.001,
+        )  # fmt: skip
+    out = run_summary(run)
+    assert out["final_classical_error"] == pytest.approx(0.5 / 3)
+    assert out["final_image_position_error_m"] == pytest.approx(0.002)
+    assert "ot_ms_median" not in out
+    assert "p" in format_table(summary("s", [run]))
