@@ -23,7 +23,9 @@ linear and the angular speed within the limits).
   frame. The twist is computed per frame and held (in the camera frame) until the next.
 * ``dense_depth``: the whole depth map, per frame, held likewise.
 
-The loop's stop rule is pose mode's: the pose to the taught target within tolerance.
+The loop's stop rule is pose mode's: the pose to the taught target within tolerance;
+PBVS on the image estimate stops like the image modes instead, when the motion still to
+make towards the target it estimates is within the tolerances (:meth:`PBVSLaw.remaining`).
 A frame on which the features are not found (the hole not wholly in view, the depth
 maps with no common pixel) holds a zero twist.
 """
