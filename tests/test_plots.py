@@ -264,6 +264,18 @@ def test_individual_functions_raise_missing_data(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+def test_energy_skips_runs_without_h_d(tmp_path: Path) -> None:
+    """The classical baselines record H_d as NaN: no empty energy figure for them."""
+    traj = make_traj(("pose1", "pose2"))
+    traj["pose2_H_d"] = np.full(T, np.nan)
+    assert_png(plots.plot_energy(traj, tmp_path))
+    traj["pose1_H_d"] = np.full(T, np.nan)
+    (tmp_path / "energy_H_d.png").unlink()
+    with pytest.raises(plots.MissingDataError, match="no run has H_d"):
+        plots.plot_energy(traj, tmp_path)
+    assert not (tmp_path / "energy_H_d.png").exists()
+
+
 def test_fig5d_is_the_input_without_gravity(tmp_path: Path) -> None:
     """Panel (d) plots u - u_gravity, which goes to zero where u itself settles on the
     gravity load; without u_gravity (older files) it falls back to u as logged."""

@@ -588,7 +588,7 @@ def plot_energy(traj: Trajectories, out_dir: Path) -> Path:
     drawn = False
     for name in names:
         s = _series(traj, name, "H_d", "energy H_d")
-        if s is None:
+        if s is None or not np.isfinite(s[1]).any():  # the classical baselines have no H_d (NaN)
             continue
         t, hd = s
         inj = _get(traj, f"{name}_energy_injected")
