@@ -258,6 +258,7 @@ class IBVSLaw(ClassicalLaw):
         if m is None or not np.all(m[1] > 0):
             self.v_cam = np.zeros(6)
             self.features = 0
+            self.error = float("nan")
             return
         px, z = m
         self.current_px = px
