@@ -56,7 +56,7 @@ from geoservo.lie import SE3
 from geoservo.results import summary, write_summary, write_trajectories
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
 from geoservo.scenario import Scenario
-from geoservo.servo import LoopSettings, Pacer, RealTimePacer, RunLog, run_servo
+from geoservo.servo import FrameLaw, LoopSettings, Pacer, RealTimePacer, RunLog, run_servo
 
 if TYPE_CHECKING:
     from geoservo.hardware.recorder import Recorder
@@ -98,6 +98,16 @@ class Controller:
         return ImageTerm(c.image, target, self.scenario.camera.T_flange_cam_calibrated, taught)
 
 
+def frame_law(controller: Controller, teaching: Teaching, session: Session) -> FrameLaw | None:
+    """The classical baseline's law of the modes that have one (``None`` otherwise)."""
+    if not controller.scenario.controller.traits.classical:
+        return None
+    from geoservo.baselines import TaughtView, build_classical
+
+    view = TaughtView(teaching.T_base_flange, teaching.depth, session.taught_corners)
+    return build_classical(controller.scenario, view, session.truth_corners)
+
+
 def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
     """The servo law of the scenario's ``[controller]``."""
     c = scenario.controller
@@ -131,6 +141,12 @@ def build_controller(scenario: Scenario) -> Controller:
             model.check_joint_vector(pose.q, f"initial[{i}].q ({pose.name})")
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
+    c = scenario.controller
+    if c.traits.classical and c.drive != "velocity":
+        raise ScenarioError(
+            f'controller.drive: mode {c.mode} is a kinematic law and needs drive = "velocity" '
+            '(it has no torque-drive form); set [controller] drive = "velocity" or --drive velocity'
+        )
     return Controller(scenario, model, build_law(scenario, model), loop_settings(scenario))
 
 
@@ -177,6 +193,9 @@ class Session:
         start_q: (6,) where a simulated arm started, rad (``None`` for the real arm).
         real: a real arm (the law runs decimated against its command rate, and the
             model's FK is checked against the controller before the first command).
+        taught_corners: (4, 3) the hole's corners in the taught camera frame, m (the
+            simulator's ground truth, for IBVS with ``corners = "truth"``), or ``None``.
+        truth_corners: the same in the current camera frame, live, or ``None``.
     """
 
     arm: Arm
@@ -185,6 +204,8 @@ class Session:
     clock: Callable[[], float]
     start_q: FloatArray | None = None
     real: bool = False
+    taught_corners: FloatArray | None = None
+    truth_corners: Callable[[], FloatArray] | None = None
 
 
 @dataclass(frozen=True)
@@ -272,7 +293,14 @@ class SimulatedDevices:
             timeout = None if safety is None else safety.depth_timeout_ms
             ctx = DeviceContext(sim=sim, rs_module=self.rs_module, depth_timeout_ms=timeout)
             camera = make_camera(self.camera, ctx)
-        yield Session(SimArm(sim), camera, SimPacer(sim), lambda: sim.time, np.asarray(start.q).copy())
+        corners, truth = None, None
+        if self.scenario.controller.traits.classical:
+            from geoservo.baselines import sim_teaching_view
+
+            view, truth = sim_teaching_view(sim, self.scenario, self.teaching)
+            corners = view.corners_cam
+        q0 = np.asarray(start.q).copy()
+        yield Session(SimArm(sim), camera, SimPacer(sim), lambda: sim.time, q0, False, corners, truth)
 
     def close(self) -> None:
         """Close the simulator (unless it was given: its owner closes it)."""
@@ -501,6 +529,7 @@ def _one_run(
         if on_frame is not None:
             on_frame(k, run)
 
+    classical = frame_law(controller, teaching, session)  # bad settings raise before anything moves
     outcome = RunOutcome(None, session.start_q, guard=guard)
     try:
         with sigterm_stops(), camera, guard if guard is not None else session.arm:
@@ -518,6 +547,7 @@ def _one_run(
                 controller.loop,
                 on_frame=frame_cb,
                 image_term=controller.image_term(teaching),
+                frame_law=classical,
             )
     except KeyboardInterrupt as exc:
         outcome.interrupted = True

@@ -12,6 +12,8 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 ``name``, ``seed``; ``[target] q``; ``[[initial]] name, q``;
 ``[controller] mode, drive, Kp, KR, Kd, Ki, servo_rate_hz, camera_rate_hz`` and
 ``[controller.limits] joint_speed, linear_speed, angular_speed``;
+``[controller.classical] gain, interaction, corners, pose, dense_stride, dense_smoothing_px,
+dense_max_jump`` (modes pbvs, ibvs, dense_depth);
 ``[controller.integral] radius, radius_rotation_deg, limit_force, limit_moment, speed,
 angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
@@ -41,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics
+from geoservo.control.classical import ClassicalSettings, classical_settings
 from geoservo.control.gains import Gains
 from geoservo.control.integral import IntegralSettings
 from geoservo.control.modes import (
@@ -90,6 +93,7 @@ class ControllerSettings:
             trust_rotation_deg, target_rate_translation, target_rate_rotation_deg`` of
             ``[controller]``, and ``[transport]``); used in the modes that have one.
         integral: the integral action (``Ki``, ``[controller.integral]``).
+        classical: the classical baselines' settings (``[controller.classical]``).
     """
 
     mode: Mode = "pose"
@@ -100,6 +104,7 @@ class ControllerSettings:
     limits: SpeedLimits = field(default_factory=SpeedLimits)
     image: ImageServoSettings = field(default_factory=ImageServoSettings)
     integral: IntegralSettings = field(default_factory=IntegralSettings)
+    classical: ClassicalSettings = field(default_factory=ClassicalSettings)
 
     @property
     def servo_rate(self) -> float:
@@ -259,6 +264,7 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
     _check_keys(
         t,
         {"mode", "drive", "Kp", "KR", "Kd", "Ki", "integral", "servo_rate_hz", "camera_rate_hz", "limits"}
+        | {"classical"}
         | set(_IMAGE_KEYS),
         "controller",
     )
@@ -302,7 +308,16 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
         limits=limits,
         image=image_servo,
         integral=_integral(t, gains),
+        classical=_classical(_table(t, "classical", w)),
     )
+
+
+def _classical(t: Mapping[str, Any]) -> ClassicalSettings:
+    """``[controller.classical]``: the baselines' settings (:mod:`geoservo.control.classical`)."""
+    try:
+        return classical_settings(t)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
 
 
 def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:
