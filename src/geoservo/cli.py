@@ -128,9 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
     from geoservo.cli_live import register as register_live
     from geoservo.cli_transport import register as register_transport
+    from geoservo.cli_view import register as register_view
 
     register_live(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
     register_transport(sub)  # transport: OT between two recorded depth frames
+    register_view(sub)  # view: Rerun recordings in the Rerun viewer
     return p
 
 

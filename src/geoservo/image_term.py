@@ -60,6 +60,7 @@ from geoservo.control.steering import steering_acceleration
 from geoservo.lie import SE3, SO3
 from geoservo.robot.model import ArmTerms
 from geoservo.transport.image_error import (
+    ImageError,
     ImageTermSettings,
     TargetMeasure,
     estimate_image_error,
@@ -150,6 +151,9 @@ class ImageTerm:
         self.target_in_use: SE3 | None = taught if settings.mode == "hybrid" else None
         self._potentials: tuple[FloatArray, FloatArray] | None = None
         self._solved = False
+        #: read-only, for recordings: the :class:`ImageError` of the last frame the OT ran on
+        #: (its correspondences ``source_cells`` -> ``image_cells``); None before one
+        self.last_error: ImageError | None = None
 
     def _within_trust(self, correction: SE3) -> bool:
         return (
@@ -198,6 +202,7 @@ class ImageTerm:
                 ran=True,
             )
         ms = 1e3 * (time.perf_counter() - t0)
+        self.last_error = err
         F = err.F
         finite = bool(np.all(np.isfinite(F.matrix)))
         image_error = float(np.linalg.norm(F.log())) if finite else float("nan")
