@@ -84,7 +84,8 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
     scenario = load_scenario("disturbance").with_initial(["pose2"])
     scenario = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, max_time=0.5))
     path = tmp_path_factory.mktemp("rerun") / "run.rrd"
-    result = run_recorded(scenario, path, depth_every=4)
+    result, recorder = run_recorded(scenario, path, depth_every=4)
+    assert recorder is not None and recorder.dropped == 0 and recorder.error is None
     return path, result
 
 

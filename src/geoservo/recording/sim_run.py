@@ -29,8 +29,13 @@ from geoservo.servo import run_servo
 from geoservo.sim.simulator import SimArm, SimCamera, SimPacer, Simulator
 
 
-def run_recorded(scenario: Scenario, path: str | Path | None, **recorder_kwargs: object) -> ExperimentResult:
-    """Run every initial pose of ``scenario``; record to ``path`` (``.rrd``) unless None."""
+def run_recorded(
+    scenario: Scenario, path: str | Path | None, **recorder_kwargs: object
+) -> tuple[ExperimentResult, RerunRecorder | None]:
+    """Run every initial pose of ``scenario``; record to ``path`` (``.rrd``) unless None.
+
+    Returns the result and the (closed) recorder, None without ``path``.
+    """
     model = ArmModel.build(scenario.model)
     validate(scenario, model)
     sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
@@ -68,7 +73,7 @@ def run_recorded(scenario: Scenario, path: str | Path | None, **recorder_kwargs:
                     on_frame=on_frame, image_term=image_term,
                 )  # fmt: skip
                 runs.append(run)
-        return ExperimentResult(scenario, teaching, runs)
+        return ExperimentResult(scenario, teaching, runs), recorder
     finally:
         if recorder is not None:
             recorder.close()
