@@ -129,10 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
     from geoservo.cli_live import register as register_live
     from geoservo.cli_transport import register as register_transport
     from geoservo.cli_view import register as register_view
+    from geoservo.ros.cli import register as register_ros
 
     register_live(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
     register_transport(sub)  # transport: OT between two recorded depth frames
     register_view(sub)  # view: Rerun recordings in the Rerun viewer
+    register_ros(sub)  # ros: the servo as a ROS 2 node
     return p
 
 

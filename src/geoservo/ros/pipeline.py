@@ -1,0 +1,440 @@
+"""The ROS node's one coupling to the servo pipeline (no rclpy here).
+
+The node feeds :class:`LatestInputs` from its subscriptions and calls :func:`servo_once`,
+which runs the loop of ``geoservo servo``: :func:`geoservo.servo.run_servo` with the
+law and image term of :func:`geoservo.experiment.build_law` /
+:func:`~geoservo.experiment.build_image_term`, the arm wrapped in
+:class:`~geoservo.hardware.guarded.GuardedArm` (speed, acceleration, workspace and
+joint-limit limits, NaN stop, watchdogs) and
+:class:`~geoservo.hardware.guarded.DecimatedArm` (twists at ``safety.command_rate_hz``),
+and the camera in :class:`~geoservo.live.GuardedCamera` (the depth watchdog). The
+"arm" here is :class:`RosArm`: its joint state is the latest ``JointState``, its
+velocity command the published twist; the camera is :class:`RosCamera`, the latest
+depth ``Image``. No second law: everything past the message conversion is the
+pipeline's.
+
+A run ends (the arm stopped: a zero twist) on stale input (:class:`StaleInputError`), a
+refused message (:class:`RefusedInputError`), a tripped watchdog or safety refusal, a newly
+taught target (:class:`TargetChanged`) or :meth:`LatestInputs.shutdown`; the node then
+says why and starts the next run when inputs are fresh again.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from geoservo._types import FloatArray
+from geoservo.camera_model import CameraIntrinsics
+from geoservo.control.servo_law import ServoLaw
+from geoservo.experiment import build_image_term, build_law, loop_settings
+from geoservo.hardware.guarded import DecimatedArm, GuardedArm
+from geoservo.hardware.interfaces import DepthFrame, Device, JointState
+from geoservo.hardware.safety import SafetyConfig
+from geoservo.lie import SE3
+from geoservo.live import GuardedCamera, load_target, resolve_safety
+from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
+from geoservo.scenario import Scenario, ScenarioError, parse_scenario
+from geoservo.servo import LoopSettings, RealTimePacer, RunLog, run_servo
+
+if TYPE_CHECKING:
+    from geoservo.image_term import ImageTerm
+
+log = logging.getLogger(__name__)
+
+
+class StaleInputError(RuntimeError):
+    """No depth frame or joint state within the input timeout."""
+
+
+class RefusedInputError(RuntimeError):
+    """A bad message (the text says which and why) stopped the run."""
+
+
+class TargetChanged(RuntimeError):  # noqa: N818 (an event, like StopIteration)
+    """A new target was taught: the run restarts towards it."""
+
+
+class Shutdown(RuntimeError):  # noqa: N818 (an event)
+    """The node is shutting down."""
+
+
+# ----- scenario + target -------------------------------------------------------------
+
+
+def scenario_data(path: str | Path | None) -> dict[str, Any]:
+    """The raw TOML tables of a scenario file or shipped name (``None``: the paper's)."""
+    shipped = resources.files("geoservo") / "scenarios"
+    name = "paper" if path is None else str(path)
+    if not Path(name).exists() and (shipped / f"{name}.toml").is_file():
+        text = (shipped / f"{name}.toml").read_text()
+    else:
+        p = Path(name)
+        if not p.is_file():
+            raise ScenarioError(f"scenario file not found: {p}")
+        text = p.read_text()
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{name}: not valid TOML: {exc}") from exc
+
+
+def scenario_with(data: Mapping[str, Any], overrides: Mapping[str, Any], source: str) -> Scenario:
+    """``data`` with ``{"section.key": value}`` overrides (the ROS parameters) applied, parsed.
+
+    Raises:
+        ScenarioError: an override that is not ``section.key``, or a bad value (the parser's
+            message names the key).
+    """
+    tables = {k: dict(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+    for name, value in overrides.items():
+        section, _, key = name.partition(".")
+        if not key or "." in key:
+            raise ScenarioError(f"parameter {name!r}: scenario parameters are named section.key")
+        table = tables.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise ScenarioError(f"parameter {name!r}: {section!r} is not a table of the scenario")
+        table[key] = list(value) if isinstance(value, list | tuple) else value
+    return parse_scenario(tables, source)
+
+
+@dataclass(frozen=True)
+class ServoParts:
+    """What one servo run needs: built once, rebuilt when a target is taught.
+
+    Attributes:
+        scenario: gains, rates, modes, safety (velocity drive).
+        model: the controller's arm model.
+        law: from :func:`~geoservo.experiment.build_law`.
+        settings: the loop's rates; no stop rule (tolerances 0, ``max_time`` inf): a node
+            holds its target.
+        tolerances: the scenario's stop rule, used to report convergence.
+        safety: resolved ``[safety]``.
+        target: the taught flange pose ``g*``.
+        target_depth: (H, W) the taught depth (m).
+        intrinsics: the target's camera intrinsics (frames must match their size).
+        T_flange_cam: the hand-eye transform.
+    """
+
+    scenario: Scenario
+    model: ArmModel
+    law: ServoLaw
+    settings: LoopSettings
+    tolerances: LoopSettings
+    safety: SafetyConfig
+    target: SE3
+    target_depth: FloatArray
+    intrinsics: CameraIntrinsics
+    T_flange_cam: SE3
+
+
+def build_parts(
+    scenario: Scenario, target_path: str | Path, input_timeout_ms: float | None = None
+) -> ServoParts:
+    """Parts for a target file (``geoservo teach`` layout) and a scenario, velocity drive.
+
+    ``input_timeout_ms`` (if given) replaces ``safety.depth_timeout_ms``: one timeout for
+    the depth watchdog and the node's input checks.
+
+    Raises:
+        ScenarioError / TargetFileError: bad scenario or target file (the message names it).
+    """
+    if scenario.controller.drive != "velocity":
+        scenario = replace(scenario, controller=replace(scenario.controller, drive="velocity"))
+    target_file = load_target(target_path)
+    safety = resolve_safety(scenario, target_file, {})
+    if input_timeout_ms is not None:
+        if not (math.isfinite(input_timeout_ms) and input_timeout_ms > 0):
+            raise ScenarioError(f"input_timeout_ms must be a positive number of ms, got {input_timeout_ms}")
+        safety = replace(safety, depth_timeout_ms=float(input_timeout_ms))
+    model = ArmModel.build(scenario.model)
+    intrinsics = target_file.intrinsics or scenario.camera.intrinsics
+    X = scenario.camera.T_flange_cam
+    if target_file.T_flange_cam is not None:
+        X = SE3.from_matrix(target_file.T_flange_cam, project=True)
+    return _parts(scenario, model, safety, target_file.target_pose(), target_file.depth_m, intrinsics, X)
+
+
+def _parts(
+    scenario: Scenario,
+    model: ArmModel,
+    safety: SafetyConfig,
+    target: SE3,
+    depth: FloatArray,
+    intrinsics: CameraIntrinsics,
+    X: SE3,
+) -> ServoParts:
+    tolerances = loop_settings(scenario)
+    settings = replace(tolerances, tol_geodesic=0.0, tol_position=0.0, tol_rotation_deg=0.0,
+                       max_time=math.inf, snapshot_steps=())  # fmt: skip
+    return ServoParts(scenario, model, build_law(scenario, model), settings, tolerances, safety, target,
+                      np.asarray(depth, dtype=np.float64), intrinsics, X)  # fmt: skip
+
+
+def taught_parts(parts: ServoParts, frame: DepthFrame, q: FloatArray) -> ServoParts:
+    """``parts`` with the target taught from the current view: ``g* = FK(q)``, depth ``frame``."""
+    T = forward_kinematics(parts.model, parts.model.create_data(), q)
+    return _parts(parts.scenario, parts.model, parts.safety, T, frame.depth, frame.intrinsics,
+                  parts.T_flange_cam)  # fmt: skip
+
+
+# ----- inputs -------------------------------------------------------------------
+
+
+class LatestInputs:
+    """The latest depth frame and joint state, with their ages; thread-safe.
+
+    Args:
+        timeout_s: a depth frame or joint state older than this is stale.
+        clock: monotonic clock, s.
+    """
+
+    def __init__(self, timeout_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"input_timeout_ms must be positive, got {1e3 * timeout_s}")
+        self.timeout_s = timeout_s
+        self._clock = clock
+        self._lock = threading.Condition()
+        self._depth: DepthFrame | None = None
+        self._depth_rx = -math.inf
+        self._joints: JointState | None = None
+        self._joints_rx = -math.inf
+        self._index = 0
+        self._refused: dict[str, str] = {}  # kind -> reason, until a good message of that kind
+        self._pending: str | None = None  # a refusal the running loop has not yet stopped on
+        self._interrupt: BaseException | None = None
+        self._stopped_at = -math.inf  # a new run needs messages received after the last stop
+
+    def put_depth(self, depth_m: FloatArray, intrinsics: CameraIntrinsics, stamp: float) -> None:
+        with self._lock:
+            self._index += 1
+            self._depth = DepthFrame(stamp, depth_m, intrinsics, self._index)
+            self._depth_rx = self._clock()
+            self._refused.pop("depth", None)
+            self._lock.notify_all()
+
+    def put_joints(self, q: FloatArray, qd: FloatArray | None, stamp: float) -> None:
+        with self._lock:
+            if qd is None:  # no velocities in the message: difference the positions
+                prev = self._joints
+                dt = 0.0 if prev is None else stamp - prev.t
+                qd = (q - prev.q) / dt if prev is not None and dt > 1e-6 else np.zeros_like(q)
+            self._joints = JointState(stamp, q, qd)
+            self._joints_rx = self._clock()
+            self._refused.pop("joints", None)
+            self._lock.notify_all()
+
+    def refuse(self, kind: str, reason: str) -> None:
+        """A bad ``kind`` ("depth" or "joints") message: the run stops (even if a good message
+        follows at once) and the next starts once a good one came."""
+        with self._lock:
+            self._refused[kind] = reason
+            self._pending = f"refused a {kind} message: {reason}"
+            self._lock.notify_all()
+
+    def interrupt(self, reason: BaseException) -> None:
+        """End the current run with ``reason`` (teach, shutdown) at its next read."""
+        with self._lock:
+            self._interrupt = reason
+            self._lock.notify_all()
+
+    def mark_stopped(self) -> None:
+        """A run ended: the next one waits for a depth frame and a joint state newer than now."""
+        with self._lock:
+            self._stopped_at = self._clock()
+
+    def _check(self) -> None:
+        if self._interrupt is not None:
+            exc, self._interrupt = self._interrupt, None
+            if isinstance(exc, Shutdown):
+                self._interrupt = exc  # stays: every later read fails too
+            raise exc
+        if self._pending is not None:
+            reason, self._pending = self._pending, None
+            raise RefusedInputError(reason)
+        if self._refused:
+            kind, reason = next(iter(self._refused.items()))
+            raise RefusedInputError(f"refused a {kind} message: {reason}")
+
+    def missing(self) -> str | None:
+        """Why a run cannot start now (None: it can)."""
+        with self._lock:
+            now = self._clock()
+            if self._refused:
+                kind, reason = next(iter(self._refused.items()))
+                return f"waiting for a good {kind} message (refused: {reason})"
+            if now - self._depth_rx > self.timeout_s:
+                return f"no depth frame within {1e3 * self.timeout_s:.0f} ms"
+            if now - self._joints_rx > self.timeout_s:
+                return f"no joint state within {1e3 * self.timeout_s:.0f} ms"
+            if self._depth_rx <= self._stopped_at:
+                return "waiting for a new depth frame since the stop"
+            if self._joints_rx <= self._stopped_at:
+                return "waiting for a new joint state since the stop"
+            return None
+
+    def wait_ready(self, timeout_s: float) -> str | None:
+        """Wait until :meth:`missing` is None or ``timeout_s`` passed; returns :meth:`missing`."""
+        end = self._clock() + timeout_s
+        with self._lock:
+            while True:
+                if isinstance(self._interrupt, Shutdown):
+                    return "shutting down"
+                reason = self.missing()
+                left = end - self._clock()
+                if reason is None or left <= 0:
+                    return reason
+                self._lock.wait(min(left, 0.05))
+
+    def _stale(self, what: str, age: float) -> str:
+        if not math.isfinite(age):
+            return f"no {what} received yet"
+        return f"no {what} for {1e3 * age:.0f} ms (input timeout {1e3 * self.timeout_s:.0f} ms)"
+
+    def depth(self) -> DepthFrame:
+        with self._lock:
+            self._check()
+            age = self._clock() - self._depth_rx
+            if self._depth is None or age > self.timeout_s:
+                raise StaleInputError(self._stale("depth frame", age))
+            return self._depth
+
+    def joints(self) -> JointState:
+        with self._lock:
+            self._check()
+            age = self._clock() - self._joints_rx
+            if self._joints is None or age > self.timeout_s:
+                raise StaleInputError(self._stale("joint state", age))
+            return self._joints
+
+    def latest(self) -> tuple[DepthFrame | None, JointState | None]:
+        with self._lock:
+            return self._depth, self._joints
+
+
+class RosArm(Device):
+    """The arm behind ROS: state from ``JointState``, velocity commands as published twists.
+
+    Args:
+        inputs: the latest inputs.
+        publish: ``(xi (6,) flange body twist m/s rad/s, T_base_flange (4, 4)) -> None``.
+        fk: ``q -> T_base_flange`` (for the twist's frame).
+    """
+
+    drives = frozenset({"velocity"})
+
+    def __init__(
+        self,
+        inputs: LatestInputs,
+        publish: Callable[[FloatArray, FloatArray], None],
+        fk: Callable[[FloatArray], FloatArray],
+    ) -> None:
+        self.inputs = inputs
+        self.publish = publish
+        self.fk = fk
+        self._T = np.eye(4)
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    def read_joint_state(self) -> JointState:
+        js = self.inputs.joints()
+        self._T = self.fk(js.q)
+        return js
+
+    def send_body_velocity(self, xi: FloatArray) -> None:
+        self.inputs.joints()  # a refusal or stale state since the read: no command
+        self.publish(np.asarray(xi, dtype=np.float64), self._T)
+
+    def send_joint_torque(self, tau: FloatArray) -> None:
+        raise NotImplementedError("the ROS node drives velocity only")
+
+    def stop(self) -> None:
+        self.publish(np.zeros(6), self._T)
+
+
+class RosCamera(Device):
+    """The depth camera behind ROS: the latest depth ``Image`` (repeated until a new one)."""
+
+    def __init__(self, inputs: LatestInputs, intrinsics: CameraIntrinsics) -> None:
+        self.inputs = inputs
+        self._intrinsics = intrinsics
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    def read_depth(self) -> DepthFrame:
+        return self.inputs.depth()
+
+
+def servo_once(
+    parts: ServoParts,
+    inputs: LatestInputs,
+    publish: Callable[[FloatArray, FloatArray], None],
+    on_frame: Callable[[int, RunLog, ImageTerm | None], None] | None = None,
+    name: str = "ros",
+) -> RunLog:
+    """One run of the ``geoservo servo`` loop on the ROS inputs, until an exception ends it.
+
+    The exception (StaleInputError, RefusedInputError, TargetChanged, Shutdown, a safety error)
+    propagates after the arm was stopped (a zero twist published).
+    """
+    model = parts.model
+    data = model.create_data()
+
+    def fk(q: FloatArray) -> FloatArray:
+        return forward_kinematics(model, data, q).matrix
+
+    def jac(q: FloatArray) -> FloatArray:
+        return body_jacobian(model, data, q)
+
+    arm = RosArm(inputs, publish, fk)
+    guard = GuardedArm(
+        arm,
+        parts.safety,
+        jacobian=jac,
+        forward_kinematics=fk,
+        points_flange=[[0.0, 0.0, 0.0], list(parts.T_flange_cam.translation)],
+        joint_limits=(model.lower_limits, model.upper_limits),
+    )
+    loop_arm = DecimatedArm(guard, parts.safety.command_rate_hz)
+    camera = GuardedCamera(RosCamera(inputs, parts.intrinsics), guard)
+    scenario = replace(parts.scenario, camera=replace(parts.scenario.camera, intrinsics=parts.intrinsics,
+                                                      T_flange_cam=parts.T_flange_cam))  # fmt: skip
+    image_term = build_image_term(scenario, parts.target_depth, parts.target)
+    cb = None
+    if on_frame is not None:
+
+        def cb(k: int, run: RunLog) -> None:
+            on_frame(k, run, image_term)
+
+    with camera, guard:
+        return run_servo(name, loop_arm, camera, RealTimePacer(), model, parts.target, parts.law,
+                         parts.settings, on_frame=cb, image_term=image_term)  # fmt: skip
+
+
+def trim(run: RunLog, keep: int = 2) -> None:
+    """Drop all but the newest ``keep`` rows of ``run`` (a node runs for hours)."""
+    for rows in run.rows.values():
+        if len(rows) > keep:
+            del rows[:-keep]

@@ -1,0 +1,296 @@
+"""The ROS 2 node in-process on localhost, closing the loop through the MuJoCo simulator.
+
+A test publisher plays the simulator's rendered depth frames, its CameraInfo and its
+joint states; the twists the node publishes are integrated on the simulator (its
+velocity drive). Skips where rclpy (extra ``[ros]``) is not installed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
+
+from geometry_msgs.msg import TwistStamped  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, JointState  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from geoservo.experiment import place_feature  # noqa: E402
+from geoservo.live import write_target  # noqa: E402
+from geoservo.robot.model import ArmModel, forward_kinematics  # noqa: E402
+from geoservo.scenario import load_scenario  # noqa: E402
+from geoservo.sim.simulator import Simulator  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+JOINTS = [f"joint{i}" for i in range(1, 7)]
+#: start offset from the taught joint angles (rad): about 3 cm and 4 degrees at the flange
+OFFSET = np.array([0.04, -0.03, 0.03, 0.04, -0.03, 0.04])
+DEPTH_HZ = 15.0
+JOINT_HZ = 100.0
+PHYSICS_DT = 0.004
+INPUT_TIMEOUT_MS = 300.0
+
+
+class Plant:
+    """The simulated xArm6 and camera behind ROS topics (one thread owns the simulator)."""
+
+    def __init__(self, node: Node, scenario: Any, start_q: np.ndarray, target_q: np.ndarray) -> None:
+        self.node = node
+        self.scenario = scenario
+        self.start_q = start_q
+        self.target_q = target_q
+        self.img_pub = node.create_publisher(Image, "/camera/camera/depth/image_rect_raw", 5)
+        self.info_pub = node.create_publisher(CameraInfo, "/camera/camera/depth/camera_info", 5)
+        self.js_pub = node.create_publisher(JointState, "/joint_states", 20)
+        node.create_subscription(TwistStamped, "/servo_node/delta_twist_cmds", self._on_twist, 50)
+        self.lock = threading.Lock()
+        self.twist = np.zeros(6)
+        self.twists: list[tuple[float, np.ndarray]] = []  # (receive time, twist)
+        self.depth_on = threading.Event()
+        self.depth_on.set()
+        self.stop = threading.Event()
+        self.ready = threading.Event()
+        self.flange: np.ndarray | None = None
+        self.taught_pose: np.ndarray | None = None
+        self.target_file: Path | None = None
+        self.error: BaseException | None = None
+
+    def _on_twist(self, msg: TwistStamped) -> None:
+        t, a = msg.twist.linear, msg.twist.angular
+        xi = np.array([t.x, t.y, t.z, a.x, a.y, a.z])
+        with self.lock:
+            self.twist = xi
+            self.twists.append((time.monotonic(), xi))
+
+    def teach(self, folder: Path) -> None:
+        """Write the target file (at ``target_q``) in the plant thread's simulator."""
+        self._folder = folder
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except BaseException as exc:
+            self.error = exc
+            self.ready.set()
+            raise
+
+    def _run(self) -> None:
+        sc = self.scenario
+        sim = Simulator(sc.plant, sc.camera, sc.scene)
+        model = ArmModel.build(sc.model)
+        try:
+            T_feature = place_feature(sim, sc, self.target_q)
+            depth = sim.render_depth()
+            pose = forward_kinematics(model, model.create_data(), self.target_q).matrix
+            self.taught_pose = pose
+            self.target_file = write_target(
+                self._folder / "target.npz", q=self.target_q, pose=pose, depth_m=depth,
+                intrinsics=sc.camera.intrinsics, T_flange_cam=sc.camera.T_flange_cam.matrix,
+            )  # fmt: skip
+            sim.set_feature_pose(T_feature)
+            sim.reset(self.start_q)
+            sim.set_body_velocity(np.zeros(6))
+            self.ready.set()
+            intr = sc.camera.intrinsics
+            t0 = time.monotonic()
+            next_js = next_img = t0
+            sim_t = 0.0
+            while not self.stop.is_set():
+                now = time.monotonic()
+                # physics in step with the wall clock (at most 50 ms per catch-up)
+                lag = min(now - t0 - sim_t, 0.05)
+                with self.lock:
+                    sim.set_body_velocity(self.twist)
+                while lag >= PHYSICS_DT:
+                    sim.advance(PHYSICS_DT)
+                    sim_t += PHYSICS_DT
+                    lag -= PHYSICS_DT
+                if now - t0 - sim_t > 0.05:
+                    sim_t = now - t0 - 0.05
+                self.flange = sim.flange_pose().matrix.copy()
+                stamp = self.node.get_clock().now().to_msg()
+                if now >= next_js:
+                    js = sim.joint_state()
+                    msg = JointState(name=JOINTS, position=[float(v) for v in js.q],
+                                     velocity=[float(v) for v in js.qd])  # fmt: skip
+                    msg.header.stamp = stamp
+                    self.js_pub.publish(msg)
+                    next_js += 1.0 / JOINT_HZ
+                if now >= next_img and self.depth_on.is_set():
+                    mm = np.clip(np.rint(sim.render_depth() * 1e3), 0, 65535).astype("<u2")
+                    img = Image(height=intr.height, width=intr.width, encoding="16UC1", is_bigendian=0,
+                                step=2 * intr.width, data=mm.tobytes())  # fmt: skip
+                    img.header.stamp = stamp
+                    info = CameraInfo(height=intr.height, width=intr.width)
+                    info.k = [float(v) for v in intr.matrix().reshape(-1)]
+                    info.header.stamp = stamp
+                    self.info_pub.publish(info)
+                    self.img_pub.publish(img)
+                    next_img += 1.0 / DEPTH_HZ
+                elif now >= next_img:
+                    next_img += 1.0 / DEPTH_HZ
+                time.sleep(0.001)
+        finally:
+            sim.close()
+
+    def errors(self) -> tuple[float, float]:
+        """(m, deg) of the flange from the taught pose, measured in the simulator."""
+        assert self.flange is not None and self.taught_pose is not None
+        rel = np.linalg.inv(self.taught_pose) @ self.flange
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(rel[:3, :3]) - 1) / 2))))
+        return float(np.linalg.norm(rel[:3, 3])), ang
+
+    def twists_since(self, t: float) -> list[tuple[float, np.ndarray]]:
+        with self.lock:
+            return [(s, x) for s, x in self.twists if s >= t]
+
+
+def wait_for(pred: Any, timeout: float, step: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return bool(pred())
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Plant, Node]]:
+    from geoservo.ros.node import ServoNode, parameters
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(os.getpid() % 100) + 100)
+    scenario = load_scenario("paper")
+    scenario = dataclasses.replace(
+        scenario, controller=dataclasses.replace(scenario.controller, mode="pose", drive="velocity")
+    )
+    target_q = np.asarray(scenario.target_q)
+    plant_node = Node("geoservo_test_plant", context=context)
+    plant = Plant(plant_node, scenario, target_q + OFFSET, target_q)
+    plant.teach(tmp_path_factory.mktemp("ros"))
+    plant_thread = threading.Thread(target=plant.run, name="plant", daemon=True)
+    plant_thread.start()
+    assert plant.ready.wait(60) and plant.error is None, plant.error
+    node = ServoNode(
+        context=context,
+        parameter_overrides=parameters({
+            "target": str(plant.target_file),
+            "scenario": "paper",
+            "controller.mode": "pose",
+            "input_timeout_ms": INPUT_TIMEOUT_MS,
+            "safety.watchdog_periods": 50.0,  # a loaded CI machine stalls the loop by tens of ms
+        }),
+    )  # fmt: skip
+    executor = MultiThreadedExecutor(num_threads=3, context=context)
+    executor.add_node(node)
+    executor.add_node(plant_node)
+    spin = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    spin.start()
+    node.start()
+    try:
+        yield node, plant, plant_node
+    finally:
+        node.close()
+        plant.stop.set()
+        plant_thread.join(10)
+        executor.shutdown()
+        node.destroy_node()
+        plant_node.destroy_node()
+        rclpy.shutdown(context=context)
+        spin.join(5)
+
+
+def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, Plant, Node]) -> None:
+    node, plant, _ = system
+    p0, _ = plant.errors()
+    assert p0 > 0.01  # starts centimetres away
+    # twists arrive, moving the arm
+    assert wait_for(lambda: any(np.any(x != 0) for _, x in plant.twists_since(0)), 30), node.reason
+    # a stopped depth topic: zero twist within the input timeout, said in the diagnostics
+    t_stop = time.monotonic()
+    plant.depth_on.clear()
+    assert wait_for(lambda: node.state == "waiting", 5.0), (node.state, node.reason)
+    assert "no depth frame" in node.reason
+    t_quiet = time.monotonic()
+    time.sleep(0.3)
+    late = plant.twists_since(t_quiet)
+    assert all(np.all(x == 0) for _, x in late)  # nothing but zero twists once stopped
+    moving = [s for s, x in plant.twists_since(t_stop) if np.any(x != 0)]
+    # the last non-zero twist came within the timeout (plus one camera period and scheduling slack)
+    assert not moving or moving[-1] - t_stop < INPUT_TIMEOUT_MS / 1e3 + 0.25
+    stopped_at = plant.errors()
+    plant.depth_on.set()
+    # servoing resumes and converges (errors measured in the simulator, not by the node)
+    assert wait_for(lambda: plant.errors()[0] < 1e-3 and plant.errors()[1] < 0.2, 60), (
+        plant.errors(), node.state, node.reason,
+    )  # fmt: skip
+    assert stopped_at[0] > plant.errors()[0]
+    # the twist rate is the configured command rate (median interval of the last second)
+    t1 = time.monotonic()
+    time.sleep(1.0)
+    stamps = np.array([s for s, _ in plant.twists_since(t1)])
+    period = 1.0 / node.parts.safety.command_rate_hz
+    assert stamps.size > 10
+    assert 0.5 * period < float(np.median(np.diff(stamps))) < 2.0 * period
+
+
+def test_bad_messages_are_refused_with_a_log_line_and_a_zero_twist(
+    system: tuple[Any, Plant, Node], capfd: pytest.CaptureFixture[str]
+) -> None:
+    node, plant, plant_node = system
+    assert wait_for(lambda: node.state in ("servoing", "converged"), 30), (node.state, node.reason)
+    intr = plant.scenario.camera.intrinsics
+    bad_img = plant_node.create_publisher(Image, "/camera/camera/depth/image_rect_raw", 5)
+    bad_js = plant_node.create_publisher(JointState, "/joint_states", 5)
+    time.sleep(0.5)  # discovery
+    cases: list[tuple[Any, Any, str]] = [
+        (bad_img, Image(height=intr.height, width=intr.width, encoding="rgb8", step=3 * intr.width,
+                        data=bytes(3 * intr.width * intr.height)), "not a depth encoding"),
+        (bad_img, Image(height=10, width=10, encoding="16UC1", step=20, data=bytes(200)), "CameraInfo says"),
+        (bad_img, Image(height=intr.height, width=intr.width, encoding="32FC1", step=4 * intr.width,
+                        data=np.full(intr.shape, np.nan, "<f4").tobytes()), "NaN"),
+        (bad_js, JointState(name=JOINTS, position=[0.0] * 5 + [math.nan]), "NaN"),
+    ]  # fmt: skip
+    for pub, msg, words in cases:
+        t = time.monotonic()
+        runs = node.runs
+        pub.publish(msg)
+        assert wait_for(lambda t=t: any(np.all(x == 0) for _, x in plant.twists_since(t)), 5.0), words
+        seen: list[str] = []
+
+        def logged(words: str = words, seen: list[str] = seen) -> bool:
+            seen.append(capfd.readouterr().err)
+            return any(f"refused {kind} message" in "".join(seen) for kind in ("depth", "joints")) and (
+                words in "".join(seen)
+            )
+
+        assert wait_for(logged, 5.0), (words, seen)
+
+        # the run stopped; the node servos again (a new run) on the next good messages
+        def again(runs: int = runs) -> bool:
+            return node.runs > runs and node.state in ("servoing", "converged")
+
+        assert wait_for(again, 10.0), (words, node.state, node.reason)
+    # teaching the current view makes it the target
+    assert wait_for(lambda: node.inputs.missing() is None, 5.0), node.inputs.missing()
+    client = plant_node.create_client(Trigger, "/geoservo_servo/teach")
+    assert client.wait_for_service(timeout_sec=5.0)
+    future = client.call_async(Trigger.Request())
+    assert wait_for(future.done, 10.0)
+    result = future.result()
+    assert result is not None and result.success, result
+    np.testing.assert_allclose(node.parts.target.translation, plant.flange[:3, 3], atol=2e-3)
