@@ -13,7 +13,6 @@ import os
 import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,141 +20,19 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
 
-from geometry_msgs.msg import TwistStamped  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image, JointState  # noqa: E402
+from sensor_msgs.msg import Image, JointState  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from geoservo.experiment import place_feature  # noqa: E402
-from geoservo.live import write_target  # noqa: E402
-from geoservo.robot.model import ArmModel, forward_kinematics  # noqa: E402
+from geoservo.ros.sim_plant import JOINTS, SimPlant  # noqa: E402
 from geoservo.scenario import load_scenario  # noqa: E402
-from geoservo.sim.simulator import Simulator  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
-JOINTS = [f"joint{i}" for i in range(1, 7)]
 #: start offset from the taught joint angles (rad): about 3 cm and 4 degrees at the flange
 OFFSET = np.array([0.04, -0.03, 0.03, 0.04, -0.03, 0.04])
-DEPTH_HZ = 15.0
-JOINT_HZ = 100.0
-PHYSICS_DT = 0.004
 INPUT_TIMEOUT_MS = 300.0
-
-
-class Plant:
-    """The simulated xArm6 and camera behind ROS topics (one thread owns the simulator)."""
-
-    def __init__(self, node: Node, scenario: Any, start_q: np.ndarray, target_q: np.ndarray) -> None:
-        self.node = node
-        self.scenario = scenario
-        self.start_q = start_q
-        self.target_q = target_q
-        self.img_pub = node.create_publisher(Image, "/camera/camera/depth/image_rect_raw", 5)
-        self.info_pub = node.create_publisher(CameraInfo, "/camera/camera/depth/camera_info", 5)
-        self.js_pub = node.create_publisher(JointState, "/joint_states", 20)
-        node.create_subscription(TwistStamped, "/servo_node/delta_twist_cmds", self._on_twist, 50)
-        self.lock = threading.Lock()
-        self.twist = np.zeros(6)
-        self.twists: list[tuple[float, np.ndarray]] = []  # (receive time, twist)
-        self.depth_on = threading.Event()
-        self.depth_on.set()
-        self.stop = threading.Event()
-        self.ready = threading.Event()
-        self.flange: np.ndarray | None = None
-        self.taught_pose: np.ndarray | None = None
-        self.target_file: Path | None = None
-        self.error: BaseException | None = None
-
-    def _on_twist(self, msg: TwistStamped) -> None:
-        t, a = msg.twist.linear, msg.twist.angular
-        xi = np.array([t.x, t.y, t.z, a.x, a.y, a.z])
-        with self.lock:
-            self.twist = xi
-            self.twists.append((time.monotonic(), xi))
-
-    def teach(self, folder: Path) -> None:
-        """Write the target file (at ``target_q``) in the plant thread's simulator."""
-        self._folder = folder
-
-    def run(self) -> None:
-        try:
-            self._run()
-        except BaseException as exc:
-            self.error = exc
-            self.ready.set()
-            raise
-
-    def _run(self) -> None:
-        sc = self.scenario
-        sim = Simulator(sc.plant, sc.camera, sc.scene)
-        model = ArmModel.build(sc.model)
-        try:
-            T_feature = place_feature(sim, sc, self.target_q)
-            depth = sim.render_depth()
-            pose = forward_kinematics(model, model.create_data(), self.target_q).matrix
-            self.taught_pose = pose
-            self.target_file = write_target(
-                self._folder / "target.npz", q=self.target_q, pose=pose, depth_m=depth,
-                intrinsics=sc.camera.intrinsics, T_flange_cam=sc.camera.T_flange_cam.matrix,
-            )  # fmt: skip
-            sim.set_feature_pose(T_feature)
-            sim.reset(self.start_q)
-            sim.set_body_velocity(np.zeros(6))
-            self.ready.set()
-            intr = sc.camera.intrinsics
-            t0 = time.monotonic()
-            next_js = next_img = t0
-            sim_t = 0.0
-            while not self.stop.is_set():
-                now = time.monotonic()
-                # physics in step with the wall clock (at most 50 ms per catch-up)
-                lag = min(now - t0 - sim_t, 0.05)
-                with self.lock:
-                    sim.set_body_velocity(self.twist)
-                while lag >= PHYSICS_DT:
-                    sim.advance(PHYSICS_DT)
-                    sim_t += PHYSICS_DT
-                    lag -= PHYSICS_DT
-                if now - t0 - sim_t > 0.05:
-                    sim_t = now - t0 - 0.05
-                self.flange = sim.flange_pose().matrix.copy()
-                stamp = self.node.get_clock().now().to_msg()
-                if now >= next_js:
-                    js = sim.joint_state()
-                    msg = JointState(name=JOINTS, position=[float(v) for v in js.q],
-                                     velocity=[float(v) for v in js.qd])  # fmt: skip
-                    msg.header.stamp = stamp
-                    self.js_pub.publish(msg)
-                    next_js += 1.0 / JOINT_HZ
-                if now >= next_img and self.depth_on.is_set():
-                    mm = np.clip(np.rint(sim.render_depth() * 1e3), 0, 65535).astype("<u2")
-                    img = Image(height=intr.height, width=intr.width, encoding="16UC1", is_bigendian=0,
-                                step=2 * intr.width, data=mm.tobytes())  # fmt: skip
-                    img.header.stamp = stamp
-                    info = CameraInfo(height=intr.height, width=intr.width)
-                    info.k = [float(v) for v in intr.matrix().reshape(-1)]
-                    info.header.stamp = stamp
-                    self.info_pub.publish(info)
-                    self.img_pub.publish(img)
-                    next_img += 1.0 / DEPTH_HZ
-                elif now >= next_img:
-                    next_img += 1.0 / DEPTH_HZ
-                time.sleep(0.001)
-        finally:
-            sim.close()
-
-    def errors(self) -> tuple[float, float]:
-        """(m, deg) of the flange from the taught pose, measured in the simulator."""
-        assert self.flange is not None and self.taught_pose is not None
-        rel = np.linalg.inv(self.taught_pose) @ self.flange
-        ang = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(rel[:3, :3]) - 1) / 2))))
-        return float(np.linalg.norm(rel[:3, 3])), ang
-
-    def twists_since(self, t: float) -> list[tuple[float, np.ndarray]]:
-        with self.lock:
-            return [(s, x) for s, x in self.twists if s >= t]
 
 
 def wait_for(pred: Any, timeout: float, step: float = 0.02) -> bool:
@@ -168,7 +45,7 @@ def wait_for(pred: Any, timeout: float, step: float = 0.02) -> bool:
 
 
 @pytest.fixture(scope="module")
-def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Plant, Node]]:
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, SimPlant, Node]]:
     from geoservo.ros.node import ServoNode, parameters
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -180,11 +57,8 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Plan
     )
     target_q = np.asarray(scenario.target_q)
     plant_node = Node("geoservo_test_plant", context=context)
-    plant = Plant(plant_node, scenario, target_q + OFFSET, target_q)
-    plant.teach(tmp_path_factory.mktemp("ros"))
-    plant_thread = threading.Thread(target=plant.run, name="plant", daemon=True)
-    plant_thread.start()
-    assert plant.ready.wait(60) and plant.error is None, plant.error
+    plant = SimPlant(plant_node, scenario, target_q + OFFSET, target_q, tmp_path_factory.mktemp("ros"))
+    plant.start()
     node = ServoNode(
         context=context,
         parameter_overrides=parameters({
@@ -205,8 +79,7 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Plan
         yield node, plant, plant_node
     finally:
         node.close()
-        plant.stop.set()
-        plant_thread.join(10)
+        plant.close()
         executor.shutdown()
         node.destroy_node()
         plant_node.destroy_node()
@@ -214,7 +87,7 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Plan
         spin.join(5)
 
 
-def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, Plant, Node]) -> None:
+def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant, Node]) -> None:
     node, plant, _ = system
     p0, _ = plant.errors()
     assert p0 > 0.01  # starts centimetres away
@@ -249,7 +122,7 @@ def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, Plant, N
 
 
 def test_bad_messages_are_refused_with_a_log_line_and_a_zero_twist(
-    system: tuple[Any, Plant, Node], capfd: pytest.CaptureFixture[str]
+    system: tuple[Any, SimPlant, Node], capfd: pytest.CaptureFixture[str]
 ) -> None:
     node, plant, plant_node = system
     assert wait_for(lambda: node.state in ("servoing", "converged"), 30), (node.state, node.reason)
