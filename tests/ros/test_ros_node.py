@@ -13,6 +13,8 @@ import os
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +22,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import Image, JointState  # noqa: E402
@@ -44,8 +47,9 @@ def wait_for(pred: Any, timeout: float, step: float = 0.02) -> bool:
     return bool(pred())
 
 
-@pytest.fixture(scope="module")
-def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, SimPlant, Node]]:
+@contextmanager
+def running(folder: Path, mode: str = "pose", **params: Any) -> Iterator[tuple[Any, SimPlant, Node]]:
+    """The node and the simulated plant, spun on localhost in a context of their own."""
     from geoservo.ros.node import ServoNode, parameters
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -53,38 +57,54 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, SimP
     rclpy.init(context=context, domain_id=int(os.getpid() % 100) + 100)
     scenario = load_scenario("paper")
     scenario = dataclasses.replace(
-        scenario, controller=dataclasses.replace(scenario.controller, mode="pose", drive="velocity")
+        scenario, controller=dataclasses.replace(scenario.controller, mode=mode, drive="velocity")
     )
     target_q = np.asarray(scenario.target_q)
     plant_node = Node("geoservo_test_plant", context=context)
-    plant = SimPlant(plant_node, scenario, target_q + OFFSET, target_q, tmp_path_factory.mktemp("ros"))
-    plant.start()
-    node = ServoNode(
-        context=context,
-        parameter_overrides=parameters({
-            "target": str(plant.target_file),
-            "scenario": "paper",
-            "controller.mode": "pose",
-            "input_timeout_ms": INPUT_TIMEOUT_MS,
-            "safety.watchdog_periods": 50.0,  # a loaded CI machine stalls the loop by tens of ms
-        }),
-    )  # fmt: skip
+    plant = SimPlant(plant_node, scenario, target_q + OFFSET, target_q, folder)
+    diagnostics: list[str] = []
+    plant_node.create_subscription(
+        DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(s.message for s in m.status), 10
+    )
+    plant.diagnostics = diagnostics  # type: ignore[attr-defined]
+    node = None
     executor = MultiThreadedExecutor(num_threads=3, context=context)
-    executor.add_node(node)
-    executor.add_node(plant_node)
     spin = threading.Thread(target=executor.spin, name="executor", daemon=True)
-    spin.start()
-    node.start()
     try:
+        plant.start()
+        node = ServoNode(
+            context=context,
+            parameter_overrides=parameters({
+                "target": str(plant.target_file),
+                "scenario": "paper",
+                "controller.mode": mode,
+                "input_timeout_ms": INPUT_TIMEOUT_MS,
+                "safety.watchdog_periods": 50.0,  # a loaded CI machine stalls the loop by tens of ms
+                **params,
+            }),
+        )  # fmt: skip
+        executor.add_node(node)
+        executor.add_node(plant_node)
+        spin.start()
+        node.start()
         yield node, plant, plant_node
     finally:
-        node.close()
+        if node is not None:
+            node.close()
         plant.close()
         executor.shutdown()
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         plant_node.destroy_node()
         rclpy.shutdown(context=context)
-        spin.join(5)
+        if spin.is_alive():
+            spin.join(5)
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, SimPlant, Node]]:
+    with running(tmp_path_factory.mktemp("ros")) as parts:
+        yield parts
 
 
 def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant, Node]) -> None:
@@ -98,6 +118,7 @@ def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant
     plant.depth_on.clear()
     assert wait_for(lambda: node.state == "waiting", 5.0), (node.state, node.reason)
     assert "no depth frame" in node.reason
+    assert wait_for(lambda: any("no depth frame" in m for m in plant.diagnostics), 2.0)  # type: ignore[attr-defined]
     t_quiet = time.monotonic()
     time.sleep(0.3)
     late = plant.twists_since(t_quiet)
@@ -167,3 +188,21 @@ def test_bad_messages_are_refused_with_a_log_line_and_a_zero_twist(
     result = future.result()
     assert result is not None and result.success, result
     np.testing.assert_allclose(node.parts.target.translation, plant.flange[:3, 3], atol=2e-3)
+
+
+def test_node_records_its_runs_to_rerun(tmp_path: Path) -> None:
+    pytest.importorskip("rerun", reason="rerun-sdk not installed (extra [viewer])")
+    pytest.importorskip("datafusion", reason="rerun-sdk[catalog] not installed (extra [viewer])")
+    from rerun.chunk import RrdReader
+
+    path = tmp_path / "node.rrd"
+    with running(tmp_path, "hybrid", rerun=str(path)) as (node, plant, _):
+        assert wait_for(lambda: node.state in ("servoing", "converged") and node.runs >= 1, 30), node.reason
+        assert wait_for(lambda: plant.errors()[0] < 0.02, 30), plant.errors()
+        time.sleep(1.0)
+    table = RrdReader(path).stream().collect().reader(index="frame").to_arrow_table()
+    names = set(table.column_names)
+    run = f"run{node.runs}"
+    for entity in ("series/position_error", "series/u", "world/arm/link6", "world/camera/image/depth",
+                   "world/camera/image/correspondences"):  # fmt: skip
+        assert any(n.startswith(f"/{run}/{entity}:") for n in names), (entity, sorted(names)[:20])

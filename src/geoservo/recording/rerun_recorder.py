@@ -231,7 +231,12 @@ class RerunRecorder:
         return _Tap(camera, self)
 
     def watch(self, image_term: ImageTerm | None) -> None:
-        """Take correspondences and target poses from ``image_term`` (None: pose mode)."""
+        """Take correspondences and target poses from ``image_term`` (None: pose mode).
+
+        Watching the term already watched changes nothing (the node calls this per frame).
+        """
+        if image_term is self._image_term:
+            return
         self._image_term = image_term
         self._last_err = None
 

@@ -254,6 +254,7 @@ class ServoNode(Node):
         parts = self.parts
         rows = run.rows
         if self._recorder is not None:
+            self._recorder.watch(image_term)
             self._recorder.on_frame(k, run)
         T_use = parts.target.matrix
         if image_term is not None:
@@ -284,13 +285,12 @@ class ServoNode(Node):
                     self.get_logger().warning(f"not servoing: {reason}")
                     self.state, self.reason = "waiting", reason
                 continue
-            if self._recorder is not None:
-                self._recorder.watch(None)
             self.runs += 1
             self.state, self.reason = "servoing", ""
             try:
                 name = f"run{self.runs}"
-                servo_once(self.parts, self.inputs, self.publish_twist, self._on_frame, name=name)
+                tap = None if self._recorder is None else self._recorder.tap
+                servo_once(self.parts, self.inputs, self.publish_twist, self._on_frame, name=name, tap=tap)
             except Shutdown:
                 return
             except (StaleInputError, RefusedInputError, TargetChanged) as exc:

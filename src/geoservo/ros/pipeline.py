@@ -39,7 +39,7 @@ from geoservo.camera_model import CameraIntrinsics
 from geoservo.control.servo_law import ServoLaw
 from geoservo.experiment import build_image_term, build_law, loop_settings
 from geoservo.hardware.guarded import DecimatedArm, GuardedArm
-from geoservo.hardware.interfaces import DepthFrame, Device, JointState
+from geoservo.hardware.interfaces import DepthCamera, DepthFrame, Device, JointState
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.lie import SE3
 from geoservo.live import GuardedCamera, load_target, resolve_safety
@@ -393,8 +393,11 @@ def servo_once(
     publish: Callable[[FloatArray, FloatArray], None],
     on_frame: Callable[[int, RunLog, ImageTerm | None], None] | None = None,
     name: str = "ros",
+    tap: Callable[[DepthCamera], DepthCamera] | None = None,
 ) -> RunLog:
     """One run of the ``geoservo servo`` loop on the ROS inputs, until an exception ends it.
+
+    ``tap`` wraps the camera the loop reads (a recorder's, to see each depth frame).
 
     The exception (StaleInputError, RefusedInputError, TargetChanged, Shutdown, a safety error)
     propagates after the arm was stopped (a zero twist published).
@@ -418,7 +421,8 @@ def servo_once(
         joint_limits=(model.lower_limits, model.upper_limits),
     )
     loop_arm = DecimatedArm(guard, parts.safety.command_rate_hz)
-    camera = GuardedCamera(RosCamera(inputs, parts.intrinsics), guard)
+    source: DepthCamera = RosCamera(inputs, parts.intrinsics)
+    camera = GuardedCamera(source if tap is None else tap(source), guard)
     scenario = replace(parts.scenario, camera=replace(parts.scenario.camera, intrinsics=parts.intrinsics,
                                                       T_flange_cam=parts.T_flange_cam))  # fmt: skip
     image_term = build_image_term(scenario, parts.target_depth, parts.target)
