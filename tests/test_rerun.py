@@ -124,7 +124,7 @@ def test_recording_reads_back_with_one_row_per_camera_frame(recorded: tuple[Path
     assert solved > 0
     arrows = _column(table, f"{R}/world/camera/image/correspondences", "Arrows2D:vectors")
     assert len(arrows) == solved
-    assert 0 < max(len(a) for a in arrows) <= 150
+    assert 0 < max(len(a) for a in arrows) <= 80
     in_use = _column(table, f"{R}/world/target/in_use", "Transform3D:translation")
     assert len(in_use) == frames
 

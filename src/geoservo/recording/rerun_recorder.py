@@ -177,7 +177,7 @@ class RerunRecorder:
         *,
         taught: SE3 | None = None,
         target_depth: FloatArray | None = None,
-        max_arrows: int = 150,
+        max_arrows: int = 80,
         depth_every: int = 5,
         queue_size: int = 64,
         application_id: str = "geoservo",
@@ -400,7 +400,7 @@ class RerunRecorder:
             )
             rec.log(
                 f"{R}/world/camera/image/correspondences",
-                rr.Arrows2D(origins=origins, vectors=vectors, colors=[(255, 140, 0)]),
+                rr.Arrows2D(origins=origins, vectors=vectors, colors=[(255, 140, 0)], radii=[0.8]),
             )
         for key, value in f.series.items():
             rec.log(f"{R}/series/{SERIES[key]}", rr.Scalars(np.atleast_1d(np.asarray(value, np.float64))))
