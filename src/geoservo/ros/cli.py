@@ -31,9 +31,7 @@ def _cmd_ros(args: argparse.Namespace) -> int:
         values["scenario"] = str(args.scenario)
     if args.rerun:
         values["rerun"] = str(args.rerun)
-    ros_args = list(args.ros_args or [])
-    if ros_args and ros_args[0] == "--":
-        ros_args = ros_args[1:]
+    ros_args = [] if args.ros_args is None else ["--ros-args", *args.ros_args]
     return main(ros_args=["geoservo-ros", *ros_args], values=values)
 
 
@@ -47,5 +45,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--target", required=True, help="target file (geoservo teach writes one)")
     p.add_argument("--scenario", default=None, help="scenario TOML or a shipped name (default: paper)")
     p.add_argument("--rerun", default=None, help="also record the run to this .rrd file (extra [viewer])")
-    p.add_argument("ros_args", nargs=argparse.REMAINDER, help="--ros-args ... passed to ROS")
+    p.add_argument(
+        "--ros-args", dest="ros_args", nargs=argparse.REMAINDER, default=None,
+        help="everything after it goes to ROS (-p NAME:=VALUE, --params-file FILE, -r FROM:=TO)",
+    )  # fmt: skip
     p.set_defaults(func=_cmd_ros)

@@ -314,7 +314,10 @@ class ServoNode(Node):
         self.inputs.interrupt(Shutdown("node shutting down"))
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        self.publish_twist(np.zeros(6), np.eye(4))
+        try:
+            self.publish_twist(np.zeros(6), np.eye(4))
+        except Exception as exc:  # the context is already gone: nothing can be published
+            log.error("could not publish the last zero twist: %s", exc)
         if self._recorder is not None:
             self._recorder.close()
 
@@ -330,8 +333,12 @@ def parameters(values: dict[str, Any]) -> list[Parameter]:
 
 
 def main(ros_args: list[str] | None = None, values: dict[str, Any] | None = None) -> int:
-    """Run the node until Ctrl-C (``geoservo ros``)."""
-    rclpy.init(args=ros_args)
+    """Run the node until Ctrl-C (``geoservo ros``); a zero twist is published on the way out."""
+    from rclpy.signals import SignalHandlerOptions
+
+    # Ctrl-C raises KeyboardInterrupt here instead of shutting the context down under the
+    # node: the last zero twist must still be publishable
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
         node = ServoNode(parameter_overrides=parameters(values or {}))
