@@ -198,6 +198,10 @@ class RerunRecorder:
         self._rr = rr
         self._rec = rr.RecordingStream(application_id)
         self._rec.save(str(self.path))
+        # the first log call imports what rerun converts with (pandas among them, 0.4 s and
+        # more): made here, before the loop starts, not in the logging thread mid-run
+        arm = model.parameters.urdf or "the shipped xArm6"
+        self._rec.log("geoservo", rr.TextDocument(f"geoservo servo runs, arm {arm}"), static=True)
         self.model = model
         self.intrinsics = intrinsics
         self.T_flange_cam = T_flange_cam
