@@ -15,6 +15,7 @@ Needs the extra ``[ros]``.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import tempfile
@@ -86,6 +87,7 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=10.0, help="wall time per mode (s)")
     p.add_argument("--modes", nargs="+", default=["pose", "hybrid"], choices=["pose", "hybrid", "image"])
     args = p.parse_args()
+    logging.basicConfig(level=logging.ERROR, format="%(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     print(f"ROS 2 middleware {rclpy.get_rmw_implementation_identifier()}; {args.seconds:.0f} s per mode")
     print("| mode | frames | latency median (ms) | latency p95 (ms) | servo runs |")

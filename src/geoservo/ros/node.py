@@ -285,6 +285,7 @@ class ServoNode(Node):
                     self.get_logger().warning(f"not servoing: {reason}")
                     self.state, self.reason = "waiting", reason
                 continue
+            self.inputs.begin_run()
             self.runs += 1
             self.state, self.reason = "servoing", ""
             try:

@@ -248,6 +248,11 @@ class LatestInputs:
             self._interrupt = reason
             self._lock.notify_all()
 
+    def begin_run(self) -> None:
+        """A run starts (inputs ready): refusals from before it no longer stop it."""
+        with self._lock:
+            self._pending = None
+
     def mark_stopped(self) -> None:
         """A run ended: the next one waits for a depth frame and a joint state newer than now."""
         with self._lock:
