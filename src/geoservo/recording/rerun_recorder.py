@@ -221,6 +221,7 @@ class RerunRecorder:
         self._last_depth: DepthFrame | None = None
         self._last_err: ImageError | None = None
         self._runs_started: set[str] = set()
+        self._estimated: set[str] = set()
         self._queue: queue.Queue[_Frame | None] = queue.Queue(maxsize=queue_size)
         self.dropped = 0
         self.logged = 0
@@ -372,7 +373,6 @@ class RerunRecorder:
                 )
         rec.log(f"{name}/world/flange", rr.TransformAxes3D(0.05), static=True)
         rec.log(f"{name}/world/target/in_use", rr.TransformAxes3D(0.06), static=True)
-        rec.log(f"{name}/world/target/estimate", rr.TransformAxes3D(0.04), static=True)
 
     def _log(self, f: _Frame) -> None:
         rr, rec = self._rr, self._rec
@@ -396,6 +396,9 @@ class RerunRecorder:
         if in_use is not None:
             rec.log(f"{R}/world/target/in_use", self._pose(in_use))
         if f.T_estimate is not None:
+            if R not in self._estimated:  # no axes at the base origin before an estimate
+                rec.log(f"{R}/world/target/estimate", rr.TransformAxes3D(0.04), static=True)
+                self._estimated.add(R)
             rec.log(f"{R}/world/target/estimate", self._pose(f.T_estimate))
         if f.correspondences is not None and self._image_term is not None and self.max_arrows > 0:
             working = self._image_term.target.measure.intrinsics
