@@ -7,98 +7,24 @@ velocity drive). Skips where rclpy (extra ``[ros]``) is not installed.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import os
-import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
+pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
 
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from sensor_msgs.msg import Image, JointState  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_srvs.srv import Trigger
 
-from geoservo.ros.sim_plant import JOINTS, SimPlant  # noqa: E402
-from geoservo.scenario import load_scenario  # noqa: E402
+from geoservo.ros.sim_plant import JOINTS, SimPlant
+from tests.ros.ros_system import INPUT_TIMEOUT_MS, running, wait_for
 
 pytestmark = pytest.mark.slow
-
-#: start offset from the taught joint angles (rad): about 3 cm and 4 degrees at the flange
-OFFSET = np.array([0.04, -0.03, 0.03, 0.04, -0.03, 0.04])
-INPUT_TIMEOUT_MS = 300.0
-
-
-def wait_for(pred: Any, timeout: float, step: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return bool(pred())
-
-
-@contextmanager
-def running(folder: Path, mode: str = "pose", **params: Any) -> Iterator[tuple[Any, SimPlant, Node]]:
-    """The node and the simulated plant, spun on localhost in a context of their own."""
-    from geoservo.ros.node import ServoNode, parameters
-
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=int(os.getpid() % 100) + 100)
-    scenario = load_scenario("paper")
-    scenario = dataclasses.replace(
-        scenario, controller=dataclasses.replace(scenario.controller, mode=mode, drive="velocity")
-    )
-    target_q = np.asarray(scenario.target_q)
-    plant_node = Node("geoservo_test_plant", context=context)
-    plant = SimPlant(plant_node, scenario, target_q + OFFSET, target_q, folder)
-    diagnostics: list[str] = []
-    plant_node.create_subscription(
-        DiagnosticArray, "/diagnostics", lambda m: diagnostics.extend(s.message for s in m.status), 10
-    )
-    plant.diagnostics = diagnostics  # type: ignore[attr-defined]
-    node = None
-    executor = MultiThreadedExecutor(num_threads=3, context=context)
-    spin = threading.Thread(target=executor.spin, name="executor", daemon=True)
-    try:
-        plant.start()
-        node = ServoNode(
-            context=context,
-            parameter_overrides=parameters({
-                "target": str(plant.target_file),
-                "scenario": "paper",
-                "controller.mode": mode,
-                "input_timeout_ms": INPUT_TIMEOUT_MS,
-                "safety.watchdog_periods": 50.0,  # a loaded CI machine stalls the loop by tens of ms
-                **params,
-            }),
-        )  # fmt: skip
-        executor.add_node(node)
-        executor.add_node(plant_node)
-        spin.start()
-        node.start()
-        yield node, plant, plant_node
-    finally:
-        if node is not None:
-            node.close()
-        plant.close()
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        plant_node.destroy_node()
-        rclpy.shutdown(context=context)
-        if spin.is_alive():
-            spin.join(5)
 
 
 @pytest.fixture(scope="module")
@@ -188,21 +114,3 @@ def test_bad_messages_are_refused_with_a_log_line_and_a_zero_twist(
     result = future.result()
     assert result is not None and result.success, result
     np.testing.assert_allclose(node.parts.target.translation, plant.flange[:3, 3], atol=2e-3)
-
-
-def test_node_records_its_runs_to_rerun(tmp_path: Path) -> None:
-    pytest.importorskip("rerun", reason="rerun-sdk not installed (extra [viewer])")
-    pytest.importorskip("datafusion", reason="rerun-sdk[catalog] not installed (extra [viewer])")
-    from rerun.chunk import RrdReader
-
-    path = tmp_path / "node.rrd"
-    with running(tmp_path, "hybrid", rerun=str(path)) as (node, plant, _):
-        assert wait_for(lambda: node.state in ("servoing", "converged") and node.runs >= 1, 30), node.reason
-        assert wait_for(lambda: plant.errors()[0] < 0.02, 30), plant.errors()
-        time.sleep(1.0)
-    table = RrdReader(path).stream().collect().reader(index="frame").to_arrow_table()
-    names = set(table.column_names)
-    run = f"run{node.runs}"
-    for entity in ("series/position_error", "series/u", "world/arm/link6", "world/camera/image/depth",
-                   "world/camera/image/correspondences"):  # fmt: skip
-        assert any(n.startswith(f"/{run}/{entity}:") for n in names), (entity, sorted(names)[:20])
