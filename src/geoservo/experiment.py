@@ -19,6 +19,7 @@ import numpy as np
 
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.pipeline import (
+    RunObserver,
     RunOutcome,
     SimulatedDevices,
     Start,
@@ -75,6 +76,7 @@ def run_experiment(
     *,
     safety: SafetyConfig | None = None,
     raise_errors: bool = True,
+    observer: RunObserver | None = None,
 ) -> ExperimentResult:
     """Run every initial pose of ``scenario`` in simulation.
 
@@ -85,6 +87,7 @@ def run_experiment(
             ``[safety]``; ``None`` there: unguarded, as the paper ran).
         raise_errors: re-raise the failure that ended a run (hardware, safety); ``False``
             keeps it in the result (:attr:`ExperimentResult.error`) with the partial runs.
+        observer: watches the runs off the control path (a Rerun recording).
 
     Raises:
         ScenarioError: invalid joint vectors, a feature out of view at the target.
@@ -100,6 +103,7 @@ def run_experiment(
             starts,
             safety=safety if safety is not None else scenario.safety,
             on_frame=on_frame,
+            observer=observer,
         )
     finally:
         devices.close()

@@ -30,10 +30,10 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -191,8 +191,10 @@ class Session:
         pacer: keeps the loop's period (simulated or wall time).
         clock: the clock of the safety layer, s.
         start_q: (6,) where a simulated arm started, rad (``None`` for the real arm).
-        real: a real arm (the law runs decimated against its command rate, and the
-            model's FK is checked against the controller before the first command).
+        real: a real arm: it runs behind the safety layer, the law decimated against
+            ``safety.command_rate_hz`` (:class:`~geoservo.hardware.guarded.DecimatedArm`).
+        startup_check: the arm is an xArm backend: the model's FK is checked against the
+            controller's TCP before the first command.
         taught_corners: (4, 3) the hole's corners in the taught camera frame, m (the
             simulator's ground truth, for IBVS with ``corners = "truth"``), or ``None``.
         truth_corners: the same in the current camera frame, live, or ``None``.
@@ -204,6 +206,7 @@ class Session:
     clock: Callable[[], float]
     start_q: FloatArray | None = None
     real: bool = False
+    startup_check: bool = False
     taught_corners: FloatArray | None = None
     truth_corners: Callable[[], FloatArray] | None = None
 
@@ -300,7 +303,15 @@ class SimulatedDevices:
             view, truth = sim_teaching_view(sim, self.scenario, self.teaching)
             corners = view.corners_cam
         q0 = np.asarray(start.q).copy()
-        yield Session(SimArm(sim), camera, SimPacer(sim), lambda: sim.time, q0, False, corners, truth)
+        yield Session(
+            SimArm(sim),
+            camera,
+            SimPacer(sim),
+            lambda: sim.time,
+            q0,
+            taught_corners=corners,
+            truth_corners=truth,
+        )
 
     def close(self) -> None:
         """Close the simulator (unless it was given: its owner closes it)."""
@@ -361,13 +372,21 @@ class RealDevices:
         )
         camera = make_camera(self.camera, ctx)
         arm = make_arm(self.arm_config, ctx)
-        yield Session(arm, camera, pacer, pacer.now, None, real=True)
+        yield Session(arm, camera, pacer, pacer.now, None, real=True, startup_check=True)
 
     def close(self) -> None:
         """Nothing held between sessions."""
 
 
-Devices = SimulatedDevices | RealDevices
+class Devices(Protocol):
+    """Where the runs happen: one :class:`Session` per run (:class:`SimulatedDevices`,
+    :class:`RealDevices`, the ROS node's)."""
+
+    def session(
+        self, start: Start, safety: SafetyConfig | None = None
+    ) -> AbstractContextManager[Session]: ...
+
+    def close(self) -> None: ...
 
 
 def place_feature(sim: Simulator, scenario: Scenario, q: FloatArray) -> SE3:
@@ -417,6 +436,22 @@ def teach_in_simulator(
 
 
 # ----- running ------------------------------------------------------------------------
+
+
+class RunObserver(Protocol):
+    """What watches the runs from outside the control path (a Rerun recording)."""
+
+    def teach(self, teaching: Teaching) -> None:
+        """The taught target of the runs to come."""
+        ...
+
+    def tap(self, camera: DepthCamera) -> DepthCamera:
+        """The camera the loop reads: ``camera`` itself, or a wrapper that sees each frame."""
+        ...
+
+    def watch(self, image_term: ImageTerm | None) -> None:
+        """The run's image term (``None`` in a mode without one)."""
+        ...
 
 
 class Terminated(KeyboardInterrupt):
@@ -488,6 +523,7 @@ def _one_run(
     dry_run: bool,
     recorder: Recorder | None,
     on_frame: Callable[[int, RunLog], None] | None,
+    observer: RunObserver | None = None,
 ) -> RunOutcome:
     model = controller.model
     kin = model.create_data()
@@ -510,7 +546,8 @@ def _one_run(
             joint_limits=(model.lower_limits, model.upper_limits),
         )
         loop_arm = DecimatedArm(guard, safety.command_rate_hz, session.clock) if session.real else guard
-    camera = GuardedCamera(session.camera, guard)  # feeds the depth watchdog; keeps the last frame
+    source = session.camera if observer is None else observer.tap(session.camera)
+    camera = GuardedCamera(source, guard)  # feeds the depth watchdog; keeps the last frame
     holder: dict[str, RunLog] = {}
 
     def frame_cb(k: int, run: RunLog) -> None:
@@ -533,9 +570,12 @@ def _one_run(
     outcome = RunOutcome(None, session.start_q, guard=guard)
     try:
         with sigterm_stops(), camera, guard if guard is not None else session.arm:
-            if session.real:
+            if session.startup_check:
                 assert safety is not None
                 _startup_check(session.arm, fk, safety)
+            image_term = controller.image_term(teaching)
+            if observer is not None:
+                observer.watch(image_term)
             outcome.run = run_servo(
                 name,
                 loop_arm,
@@ -546,7 +586,7 @@ def _one_run(
                 controller.law,
                 controller.loop,
                 on_frame=frame_cb,
-                image_term=controller.image_term(teaching),
+                image_term=image_term,
                 frame_law=classical,
             )
     except KeyboardInterrupt as exc:
@@ -581,6 +621,7 @@ def servo_runs(
     dry_run: bool = False,
     recorder: Recorder | None = None,
     on_frame: Callable[[str, int, RunLog], None] | None = None,
+    observer: RunObserver | None = None,
 ) -> list[RunOutcome]:
     """Algorithm 1 from each start, to ``teaching.T_base_flange``; stops after a failed run.
 
@@ -593,8 +634,11 @@ def servo_runs(
         dry_run: the guard only logs the motion commands.
         recorder: keeps the depth frames seen.
         on_frame: called on every camera frame with ``(run name, k, run)``.
+        observer: sees each run's camera and image term (a Rerun recording).
     """
     out: list[RunOutcome] = []
+    if observer is not None:
+        observer.teach(teaching)
     for start in starts:
         with devices.session(start, safety) as session:
             if session.real and safety is None:
@@ -613,6 +657,7 @@ def servo_runs(
                 dry_run=dry_run,
                 recorder=recorder,
                 on_frame=cb,
+                observer=observer,
             )
         out.append(outcome)
         if outcome.error is not None or outcome.interrupted:
@@ -699,6 +744,7 @@ __all__ = [
     "Devices",
     "Hooks",
     "RealDevices",
+    "RunObserver",
     "RunOutcome",
     "Session",
     "SimulatedDevices",
