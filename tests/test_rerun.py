@@ -191,3 +191,28 @@ def test_view_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixt
     assert [p.name for p in recordings_in(tmp_path)] == ["a.rrd", "b.rrd"]
     assert main(["view", str(tmp_path / "notes.txt")]) == 2
     assert "not a Rerun recording" in capsys.readouterr().err
+
+
+def test_run_and_servo_record_with_the_rerun_flag(tmp_path: Path) -> None:
+    """``--rerun FILE`` on both front doors: one series row per camera frame of the run."""
+    from rerun.chunk import RrdReader
+
+    from geoservo.cli import main
+
+    paper = Path(__file__).resolve().parents[1] / "src" / "geoservo" / "scenarios" / "paper.toml"
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(paper.read_text() + "\n[run]\nmax_time = 0.3\n")
+    target = tmp_path / "t.npz"
+    assert main(["teach", "--scenario", str(scenario), "--out", str(target)]) == 0
+    doors = {
+        "pose1": ["run", "--scenario", str(scenario), "--pose", "pose1"],
+        "servo": ["servo", "--scenario", str(scenario), "--target", str(target)],
+    }
+    for name, argv in doors.items():
+        out, rrd = tmp_path / name, tmp_path / f"{name}.rrd"
+        assert main([*argv, "--out", str(out), "--rerun", str(rrd), "--no-figures", "-q"]) == 1  # 0.3 s
+        with np.load(out / "trajectories.npz") as traj:
+            frames = traj[f"{name}_t"].shape[0]
+        table = RrdReader(rrd).stream().collect().reader(index="frame").to_arrow_table()
+        values = _column(table, f"{name}/series/position_error", "Scalars:scalars")
+        assert len(values) == frames >= 9, name

@@ -14,6 +14,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -30,11 +31,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = with_overrides(load_scenario(args.scenario), mode=args.mode, drive=args.drive, poses=args.pose)
     out = Path(args.out)
     progress = RunProgress(frames_of(scenario.run.max_time, scenario.controller.camera_rate_hz), args.quiet)
+    recorder = None
+    if args.rerun is not None:
+        from geoservo.recording.rerun_recorder import recorder_for
+
+        recorder = recorder_for(args.rerun, scenario)
+
+    def on_frame(name: str, k: int, run: Any) -> None:
+        progress(name, k, run)
+        if recorder is not None:
+            recorder.on_frame(k, run)
+
     t0 = time.perf_counter()
     try:
-        result = run_experiment(scenario, on_frame=progress, raise_errors=False)
+        result = run_experiment(scenario, on_frame=on_frame, raise_errors=False, observer=recorder)
     finally:
         progress.close()
+        if recorder is not None:
+            recorder.close()
     wall = time.perf_counter() - t0
     error = result.error
     interrupted = any(o.interrupted for o in result.outcomes)
@@ -100,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=MODES, help="override controller.mode (default: the scenario's)")
     r.add_argument("--drive", choices=DRIVES, help="override controller.drive (default: the scenario's)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    r.add_argument(
+        "--rerun", type=Path, default=None, metavar="FILE.rrd", help="also record the runs (geoservo view)"
+    )
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=_cmd_run)
     b = sub.add_parser("bench", help="benchmarks: controller step, simulator, rendering")

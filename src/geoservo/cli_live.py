@@ -205,6 +205,7 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         name=args.name,
         clear_errors=args.clear_errors,
         safety=_safety_flags(args),
+        rerun=args.rerun,
     )
     try:
         scenario = servo_scenario(opts)
@@ -367,6 +368,9 @@ def register(subparsers: Any) -> None:
     )
     s.add_argument("--name", default="servo", help="run name in the outputs (default servo)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    s.add_argument(
+        "--rerun", type=Path, default=None, metavar="FILE.rrd", help="also record the run for `geoservo view`"
+    )
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_servo)
 

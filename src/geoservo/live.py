@@ -272,6 +272,7 @@ class ServoOptions:
         clear_errors: clear an error / warning the xArm reports at start (else refused).
         safety: ``[safety]`` settings from the command line (``None``: not given),
             applied over the target file's and the scenario's.
+        rerun: also record the run to this ``.rrd`` file (``geoservo view``).
     """
 
     target: Path
@@ -290,6 +291,7 @@ class ServoOptions:
     name: str = "servo"
     clear_errors: bool = False
     safety: Mapping[str, Any] = field(default_factory=dict)
+    rerun: Path | None = None
 
 
 @dataclass
@@ -427,9 +429,17 @@ def servo_live(
             log.warning("%s: T_flange_cam differs from the simulated camera mount", target_file.path)
         devices = SimulatedDevices(scenario, model, q_taught, opts.camera, hooks.rs_module)
 
+    observer = None
+    if opts.rerun is not None:
+        from geoservo.recording.rerun_recorder import recorder_for
+
+        observer = recorder_for(opts.rerun, scenario)
+
     def on_frame(name: str, k: int, run: RunLog) -> None:
         if on_status is not None:
             on_status(k, run)
+        if observer is not None:
+            observer.on_frame(k, run)
         if hooks.on_frame is not None:
             hooks.on_frame(k, run)
 
@@ -445,10 +455,12 @@ def servo_live(
     try:
         outcomes = servo_runs(
             controller, teaching, devices, [start], safety=safety, dry_run=opts.dry_run, recorder=recorder,
-            on_frame=on_frame,
+            on_frame=on_frame, observer=observer,
         )  # fmt: skip
     finally:
         devices.close()
+        if observer is not None:
+            observer.close()
     wall = time.perf_counter() - wall0
     outcome = outcomes[0] if outcomes else RunOutcome(None)
     error = outcome.error
