@@ -115,3 +115,18 @@ def test_custom_scenario_example_writes_the_results(tmp_path: Path) -> None:
         assert traj["pose2_q"].shape == (run["steps"], 6)
         assert traj["pose2_depth"].shape[1:] == (240, 320)
     assert f"{1e3 * run['final_position_error_m']:.3f}" in stdout  # the printed table is the summary's
+
+
+@pytest.mark.slow
+def test_baselines_table_prints_a_row_per_mode_and_pose() -> None:
+    out = subprocess.run(
+        [sys.executable, str(EXAMPLES / "baselines_table.py"), "--modes", "pbvs", "ibvs", "--pose", "pose4",
+         "--max-time", "1.0"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = [line.split("|") for line in out.stdout.splitlines() if line.startswith(("| pbvs", "| ibvs"))]
+    assert [(r[1].strip(), r[2].strip()) for r in rows] == [("pbvs", "pose4"), ("ibvs", "pose4")]
+    for r in rows:
+        assert r[3].strip() == "NO" and float(r[4]) == pytest.approx(1.0, abs=0.05)  # 1 s: not there yet
+        assert float(r[5]) < 249.0  # moved towards the target from 249 mm
