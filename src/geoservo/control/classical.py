@@ -17,8 +17,8 @@ They do not reach the torque drive: there is no dynamics model in them to turn t
 twist into a wrench, and geoservo does not invent one (modes pbvs, ibvs, dense_depth
 require ``[controller] drive = "velocity"``).
 
-PBVS (Chaumette & Hutchinson 2006, Section V-A, the second choice of ``s``; ViSP's
-``vpFeatureTranslation(cMo)``/``vpFeatureThetaU(cdRc)`` law): with the current camera pose
+PBVS (Chaumette & Hutchinson 2006, the position-based law with ``s = (c*t_c, theta u)``;
+ViSP's ``vpFeatureTranslation`` / ``vpFeatureThetaU`` law): with the current camera pose
 ``(R, t)`` and the desired one ``(R*, t*)`` in any fixed frame,
 
     v = -lambda R^T (t - t*),        w = -lambda theta u,   theta u = log(R*^T R),
@@ -27,7 +27,7 @@ so that, when the camera follows the twist, ``t - t* = exp(-lambda t) (t0 - t0*)
 (a straight line in the fixed frame) and ``theta u`` decays as ``exp(-lambda t)`` about a
 fixed axis: the pose error decays exponentially at rate ``lambda``.
 
-IBVS (Chaumette & Hutchinson 2006, eq. (11)-(12)): a point at normalised image
+IBVS (Chaumette & Hutchinson 2006, the interaction matrix of an image point): a point at normalised image
 coordinates ``x = X/Z, y = Y/Z`` and depth ``Z`` moves as ``ds/dt = L_s v_c`` with
 
     L_s = [[-1/Z, 0, x/Z, x y, -(1 + x^2), y],
@@ -49,12 +49,12 @@ coordinates): ``dZ/dt = L_Z v_c`` with ``L_Z = [0, 0, -1, -yZ, xZ, 0] - Z_x L_x 
     L_Z = [ Z_x / Z,  Z_y / Z,  -(Z + x Z_x + y Z_y) / Z,
             -y Z - x y Z_x - (1 + y^2) Z_y,  x Z + (1 + x^2) Z_x + x y Z_y,  x Z_y - y Z_x ],
 
-the interaction of the depth feature in Teulière & Marchand's paper (their Section III,
-derived from the same two equations, the point motion and the depth-constancy
-``Z(x(t), y(t), t) = Z_P(t)``); the law is theirs, ``v_c = -lambda L_Z^+ (Z - Z*)``, with ``L_Z``
-at the current depth map (or the desired / the mean, as for IBVS). (Derived here from
-the two stated equations; geoservo has no copy of the paper's text to check its
-equation numbers against.)
+the interaction of the depth feature in Teulière & Marchand's paper (built from the same
+two relations, the point motion and the constancy ``Z(x(t), y(t), t) = Z_P(t)``); the law is
+theirs, ``v_c = -lambda L_Z^+ (Z - Z*)``, with ``L_Z`` at the current depth map (or the
+desired / the mean, as for IBVS). (Derived here from the two stated relations and checked
+against finite differences; geoservo has no copy of the paper's text, so no equation
+numbers are cited.)
 """
 
 from __future__ import annotations
