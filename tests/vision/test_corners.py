@@ -46,7 +46,8 @@ def test_corners_of_rendered_frames_match_the_simulator(
     rendered: dict[str, tuple[np.ndarray, np.ndarray]], name: str, tol_px: float
 ) -> None:
     """Head-on (the target) to a pixel; obliquely a few pixels, the plate's 1 cm thickness:
-    the hole's inner side wall hides part of the far edge."""
+    the hole's inner side wall hides part of the far edge (measured: up to 3.7 px with the
+    1 cm plate, about 1 px with a 1 mm one)."""
     intr = CameraIntrinsics()
     depth, P = rendered[name]
     truth = project(P, intr)
