@@ -33,9 +33,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from geoservo._types import FloatArray
-from geoservo.camera_model import CameraIntrinsics
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError
-from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame, Device, JointState
+from geoservo.hardware.interfaces import Arm, CameraWrapper, DepthCamera, DepthFrame, Device, JointState
 from geoservo.hardware.safety import (
     LimitedTwist,
     SafetyConfig,
@@ -411,7 +410,7 @@ def check_startup_pose(
     return gap
 
 
-class GuardedCamera(Device):
+class GuardedCamera(CameraWrapper):
     """A :class:`DepthCamera` that feeds a :class:`GuardedArm`'s depth watchdog.
 
     Every :meth:`read_depth` passes the frame to ``guard.feed_depth`` and then
@@ -423,20 +422,10 @@ class GuardedCamera(Device):
     """
 
     def __init__(self, camera: DepthCamera, guard: GuardedArm | None = None) -> None:
-        self.camera = camera
+        super().__init__(camera)
         self.guard = guard
         self.last_frame: DepthFrame | None = None
         self.frames_read = 0
-
-    @property
-    def intrinsics(self) -> CameraIntrinsics:
-        return self.camera.intrinsics
-
-    def connect(self) -> None:
-        self.camera.connect()
-
-    def disconnect(self) -> None:
-        self.camera.disconnect()
 
     def read_depth(self) -> DepthFrame:
         """Read a frame, feed the depth watchdog, check the watchdogs."""

@@ -131,3 +131,25 @@ class DepthCamera(Connectable, Protocol):
     def read_depth(self) -> DepthFrame:
         """Latest depth frame (blocks until one is available or raises TimeoutError)."""
         ...
+
+
+class CameraWrapper(Device):
+    """A :class:`DepthCamera` around another: the same intrinsics, connect and disconnect;
+    subclasses override :meth:`read_depth` to see each frame (guards, recorders)."""
+
+    def __init__(self, camera: DepthCamera) -> None:
+        self.camera = camera
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self.camera.intrinsics
+
+    def connect(self) -> None:
+        self.camera.connect()
+
+    def disconnect(self) -> None:
+        self.camera.disconnect()
+
+    def read_depth(self) -> DepthFrame:
+        return self.camera.read_depth()
+

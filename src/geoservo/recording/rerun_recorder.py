@@ -41,7 +41,7 @@ import pinocchio as pin
 
 from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
-from geoservo.hardware.interfaces import DepthCamera, DepthFrame
+from geoservo.hardware.interfaces import CameraWrapper, DepthCamera, DepthFrame
 from geoservo.lie import SE3
 from geoservo.recording.urdf_visuals import LinkVisual, read_link_visuals
 from geoservo.robot.model import ArmModel, default_urdf_path
@@ -92,28 +92,18 @@ class _Frame:
     correspondences: ImageError | None
 
 
-class _Tap:
+class _Tap(CameraWrapper):
     """A depth camera that remembers the last frame it gave (a reference, not a copy)."""
 
     def __init__(self, camera: DepthCamera, recorder: RerunRecorder) -> None:
-        self._camera = camera
+        super().__init__(camera)
         self._recorder = recorder
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._camera, name)
-
-    @property
-    def intrinsics(self) -> CameraIntrinsics:
-        return self._camera.intrinsics
-
-    def connect(self) -> None:
-        self._camera.connect()
-
-    def disconnect(self) -> None:
-        self._camera.disconnect()
+        return getattr(self.camera, name)
 
     def read_depth(self) -> DepthFrame:
-        frame = self._camera.read_depth()
+        frame = self.camera.read_depth()
         self._recorder._last_depth = frame
         return frame
 

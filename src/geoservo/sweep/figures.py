@@ -53,6 +53,17 @@ def _rate_panel(
     ax.legend(fontsize=8)
 
 
+def _save(fig: Any, path: Path, title: str | None) -> Path:
+    import matplotlib.pyplot as plt
+
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_figures(rows: Sequence[dict[str, Any]], controllers: Sequence[str], folder: Path) -> list[Path]:
     """Write the four figures into ``folder``; returns their paths."""
     import matplotlib
@@ -66,11 +77,7 @@ def write_figures(rows: Sequence[dict[str, Any]], controllers: Sequence[str], fo
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     _rate_panel(axes[0], rows, controllers, "initial_translation", 1e3, "initial offset, translation (mm)")
     _rate_panel(axes[1], rows, controllers, "initial_rotation_deg", 1.0, "initial offset, rotation (deg)")
-    fig.suptitle("success rate against the initial offset")
-    fig.tight_layout()
-    paths.append(folder / "success_vs_offset.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, folder / "success_vs_offset.png", "success rate against the initial offset"))
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for c in controllers:
@@ -89,20 +96,18 @@ def write_figures(rows: Sequence[dict[str, Any]], controllers: Sequence[str], fo
         ax.set_ylabel("fraction of trials")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    fig.suptitle("CDF of the final errors to the true target")
-    fig.tight_layout()
-    paths.append(folder / "error_cdf.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, folder / "error_cdf.png", "CDF of the final errors to the true target"))
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     _rate_panel(axes[0], rows, controllers, "noise_sigma_at_1m", 1e3, "depth noise at 1 m (mm)")
     _rate_panel(axes[1], rows, controllers, "hand_eye_translation", 1e3, "hand-eye error, translation (mm)")
-    fig.suptitle("success rate against the depth noise and the hand-eye error")
-    fig.tight_layout()
-    paths.append(folder / "success_vs_noise_hand_eye.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(
+        _save(
+            fig,
+            folder / "success_vs_noise_hand_eye.png",
+            "success rate against the depth noise and the hand-eye error",
+        )
+    )
 
     from geoservo.sweep.report import summarize
 
@@ -124,10 +129,7 @@ def write_figures(rows: Sequence[dict[str, Any]], controllers: Sequence[str], fo
     ax.set_ylabel("succeeded")
     ax.set_title("paired trials: row succeeded where column failed")
     fig.colorbar(im, ax=ax)
-    fig.tight_layout()
-    paths.append(folder / "paired.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    paths.append(_save(fig, folder / "paired.png", None))
     return paths
 
 
