@@ -99,7 +99,8 @@ class RunSettings:
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """Rates and stop rule of one servo run.
+    """Rates and stop rule of one servo run (built from a scenario by
+    :func:`geoservo.pipeline.loop_settings`: the defaults live in its settings).
 
     Attributes:
         servo_rate_hz: pose-law rate, Hz.
@@ -107,8 +108,8 @@ class LoopSettings:
         stop: the stop rule and snapshots.
     """
 
-    servo_rate_hz: float = 1000.0
-    camera_rate_hz: float = 30.0
+    servo_rate_hz: float
+    camera_rate_hz: float
     stop: RunSettings = field(default_factory=RunSettings)
 
 
