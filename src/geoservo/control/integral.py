@@ -57,23 +57,29 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
+from geoservo._types import FloatArray
 from geoservo.control.gains import Gains
 from geoservo.dynamics.port_hamiltonian import gyroscopic_matrix
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmTerms
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class IntegralSettings:
     """``[controller]`` keys of the integral action.
 
+    Two integrators on the same error, each with its own gain and gate (see the
+    module docstring): the main one ``z`` (gains ``Ki``, the whole residual
+    wrench, far and near) and the at-rest one ``z_rest`` (gains ``Ki_rest``,
+    bounded by ``rest_limit_force`` / ``rest_limit_moment``), which winds only
+    close to the target and while the arm is at rest: the last millimetre under
+    joint friction, where the arm sticks and the error is too small for ``Ki``.
+
     Attributes:
         Ki: (6,) integral gains on the geometric error, 1/s (``K_i z`` is a
-            wrench, ``z`` the error's integral in N s and N m s); zeros: off.
+            wrench, ``z`` the error's integral in N s and N m s); zeros: off
+            (both integrators).
         radius: (m) the integrator grows at full rate within this distance of
             the target, not at all beyond twice it.
         radius_rotation_deg: (deg) the same for the rotation error.
@@ -83,22 +89,54 @@ class IntegralSettings:
             (and the same with ``angular_speed``, rad/s, on ``|w|``): it winds
             while the arm settles, not while it travels.
         angular_speed: (rad/s), see ``speed``.
+        Ki_rest: (6,) gains of the at-rest integrator, 1/s; zeros: that one off.
+        rest_limit_force: (N) largest at-rest integral force ``|K_i,rest z_rest|_v``.
+        rest_limit_moment: (N m) largest at-rest integral moment.
+        rest_radius: (m) the at-rest integrator grows at full rate within this
+            distance of the target, not at all beyond twice it.
+        rest_radius_rotation_deg: (deg) the same for the rotation error.
+        rest_speed: (m/s) and ``rest_angular_speed`` (rad/s): its rate factor
+            ``1 / (1 + (|v| / rest_speed)^2) / (1 + (|w| / rest_angular_speed)^2)``.
+        rest_angular_speed: (rad/s), see ``rest_speed``.
     """
 
-    Ki: FloatArray = field(default_factory=lambda: np.array([1.5, 1.5, 1.5, 0.5, 0.5, 0.5]))
+    Ki: FloatArray = field(default_factory=lambda: np.array([1.5, 1.5, 1.5, 4.0, 4.0, 4.0]))
     radius: float = 0.5
     radius_rotation_deg: float = 45.0
     limit_force: float = 40.0
     limit_moment: float = 10.0
     speed: float = 0.02
     angular_speed: float = 0.1
+    Ki_rest: FloatArray = field(default_factory=lambda: np.array([15.0, 15.0, 15.0, 8.0, 8.0, 8.0]))
+    rest_limit_force: float = 3.0
+    rest_limit_moment: float = 0.5
+    rest_radius: float = 0.01
+    rest_radius_rotation_deg: float = 1.0
+    rest_speed: float = 0.0005
+    rest_angular_speed: float = 0.0025
 
     def __post_init__(self) -> None:
-        ki = np.asarray(self.Ki, dtype=np.float64).reshape(-1)
-        if ki.shape != (6,) or not np.all(np.isfinite(ki)) or np.any(ki < 0):
-            raise ValueError(f"controller.Ki: expected 6 non-negative finite gains (1/s), got {self.Ki}")
-        object.__setattr__(self, "Ki", ki)
-        positive = ("radius", "radius_rotation_deg", "limit_force", "limit_moment", "speed", "angular_speed")
+        for key in ("Ki", "Ki_rest"):
+            raw = getattr(self, key)
+            ki = np.asarray(raw, dtype=np.float64).reshape(-1)
+            if ki.shape != (6,) or not np.all(np.isfinite(ki)) or np.any(ki < 0):
+                name = "controller.Ki" if key == "Ki" else "controller.integral.Ki_rest"
+                raise ValueError(f"{name}: expected 6 non-negative finite gains (1/s), got {raw}")
+            object.__setattr__(self, key, ki)
+        positive = (
+            "radius",
+            "radius_rotation_deg",
+            "limit_force",
+            "limit_moment",
+            "speed",
+            "angular_speed",
+            "rest_limit_force",
+            "rest_limit_moment",
+            "rest_radius",
+            "rest_radius_rotation_deg",
+            "rest_speed",
+            "rest_angular_speed",
+        )
         for name in positive:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
@@ -108,6 +146,18 @@ class IntegralSettings:
     def enabled(self) -> bool:
         return bool(np.any(self.Ki > 0))
 
+    @property
+    def rest_gains(self) -> FloatArray:
+        """(6,) the at-rest integrator's gains in use (zeros when the action is off)."""
+        return self.Ki_rest if self.enabled else np.zeros(6)
+
+
+def _kd_diagonal(settings: IntegralSettings, gains: Gains, check: bool) -> FloatArray:
+    Kd = gains.Kd
+    if check and settings.enabled and not np.allclose(Kd, np.diag(np.diag(Kd))):
+        raise ValueError("controller.Ki: the integral action needs a diagonal Kd (give Kd as 6 values)")
+    return np.asarray(np.diag(Kd), dtype=np.float64)
+
 
 def integral_shift(settings: IntegralSettings, gains: Gains, check: bool = True) -> FloatArray:
     """``Lambda = K_d^-1 K_i`` (6,) as a diagonal; needs a diagonal ``K_d``.
@@ -116,10 +166,43 @@ def integral_shift(settings: IntegralSettings, gains: Gains, check: bool = True)
         ValueError: if ``K_d`` is not diagonal while the integral action is on
             (checked unless ``check=False``: the law checks once, at construction).
     """
-    Kd = gains.Kd
-    if check and settings.enabled and not np.allclose(Kd, np.diag(np.diag(Kd))):
-        raise ValueError("controller.Ki: the integral action needs a diagonal Kd (give Kd as 6 values)")
-    return np.asarray(settings.Ki / np.diag(Kd), dtype=np.float64)
+    return np.asarray(settings.Ki / _kd_diagonal(settings, gains, check), dtype=np.float64)
+
+
+def rest_shift(settings: IntegralSettings, gains: Gains) -> FloatArray:
+    """``Lambda_rest = K_d^-1 K_i,rest`` (6,), the at-rest integrator's shift."""
+    return np.asarray(settings.rest_gains / _kd_diagonal(settings, gains, False), dtype=np.float64)
+
+
+def _region(pose: SE3, target: SE3, radius: float, radius_deg: float) -> float:
+    """1 within (radius, radius_deg) of the target, 0 beyond twice, linear between."""
+    # plain floats: this runs at the servo rate
+    cos_angle = 0.5 * (float(np.einsum("ij,ij->", target.rotation, pose.rotation)) - 1.0)
+    angle_deg = math.degrees(math.acos(min(1.0, max(-1.0, cos_angle))))
+    dx = pose.translation - target.translation
+    ratio = max(math.sqrt(float(dx @ dx)) / radius, angle_deg / radius_deg)
+    return min(1.0, max(0.0, 2.0 - ratio))
+
+
+def _speed_factor(xi: FloatArray | None, speed: float, angular_speed: float) -> float:
+    if xi is None:
+        return 1.0
+    v2 = float(xi[:3] @ xi[:3]) / speed**2
+    w2 = float(xi[3:] @ xi[3:]) / angular_speed**2
+    return 1.0 / ((1.0 + v2) * (1.0 + w2))
+
+
+def _finish_gate(
+    grow: float, z: FloatArray, error: FloatArray, gains: FloatArray, limit_force: float, limit_moment: float
+) -> FloatArray:
+    wrench = gains * z
+    sigma = np.full(6, grow)
+    if float(wrench[:3] @ wrench[:3]) >= limit_force**2:
+        sigma[:3] = 0.0
+    if float(wrench[3:] @ wrench[3:]) >= limit_moment**2:
+        sigma[3:] = 0.0
+    sigma[z * error < 0.0] = 1.0
+    return sigma
 
 
 def integral_gate(
@@ -131,33 +214,33 @@ def integral_gate(
     saturated: bool,
     xi: FloatArray | None = None,
 ) -> FloatArray:
-    """Per-component rate factor ``sigma`` (6,) in [0, 1] (anti-windup).
+    """Per-component rate factor ``sigma`` (6,) in [0, 1] of the main integrator (anti-windup).
 
     A component that shrinks (``z_i e_i < 0``) always gets 1; a growing one
     gets 0 while ``saturated``, 0 while its block's ``|K_i z|`` is at its
     limit, else a ramp from 1 (within ``radius``) to 0 (beyond ``2 radius``)
     times the speed factor of the body twist ``xi`` (6,) when given.
     """
-    # plain floats: this runs at the servo rate
-    cos_angle = 0.5 * (float(np.einsum("ij,ij->", target.rotation, pose.rotation)) - 1.0)
-    angle_deg = math.degrees(math.acos(min(1.0, max(-1.0, cos_angle))))
-    dx = pose.translation - target.translation
-    ratio = max(math.sqrt(float(dx @ dx)) / settings.radius, angle_deg / settings.radius_rotation_deg)
-    grow = min(1.0, max(0.0, 2.0 - ratio))
-    if saturated:
-        grow = 0.0
-    if xi is not None:
-        v2 = float(xi[:3] @ xi[:3]) / settings.speed**2
-        w2 = float(xi[3:] @ xi[3:]) / settings.angular_speed**2
-        grow /= (1.0 + v2) * (1.0 + w2)
-    wrench = settings.Ki * z
-    sigma = np.full(6, grow)
-    if float(wrench[:3] @ wrench[:3]) >= settings.limit_force**2:
-        sigma[:3] = 0.0
-    if float(wrench[3:] @ wrench[3:]) >= settings.limit_moment**2:
-        sigma[3:] = 0.0
-    sigma[z * error < 0.0] = 1.0
-    return sigma
+    grow = 0.0 if saturated else _region(pose, target, settings.radius, settings.radius_rotation_deg)
+    grow *= _speed_factor(xi, settings.speed, settings.angular_speed)
+    return _finish_gate(grow, z, error, settings.Ki, settings.limit_force, settings.limit_moment)
+
+
+def rest_gate(
+    z_rest: FloatArray,
+    error: FloatArray,
+    settings: IntegralSettings,
+    pose: SE3,
+    target: SE3,
+    saturated: bool,
+    xi: FloatArray | None = None,
+) -> FloatArray:
+    """``sigma_rest`` (6,) in [0, 1] of the at-rest integrator: the rules of
+    :func:`integral_gate` with the ``rest_*`` region, speeds and limits."""
+    grow = 0.0 if saturated else _region(pose, target, settings.rest_radius, settings.rest_radius_rotation_deg)
+    grow *= _speed_factor(xi, settings.rest_speed, settings.rest_angular_speed)
+    limits = (settings.rest_limit_force, settings.rest_limit_moment)
+    return _finish_gate(grow, z_rest, error, settings.rest_gains, *limits)
 
 
 @dataclass(frozen=True)
@@ -167,26 +250,44 @@ class IntegralTerm:
     Attributes:
         wrench: (6,) ``u_I`` body wrench (N, N m), to add to ``u_ES + u_DI``.
         rate: (6,) ``z_dot = sigma e``.
-        sigma: (6,) the anti-windup gate.
+        sigma: (6,) the main integrator's anti-windup gate.
         shift: (6,) ``Lambda`` (diagonal).
+        rate_rest: (6,) ``z_rest_dot = sigma_rest e``.
+        sigma_rest: (6,) the at-rest integrator's gate.
+        shift_rest: (6,) ``Lambda_rest`` (diagonal).
     """
 
     wrench: FloatArray
     rate: FloatArray
     sigma: FloatArray
     shift: FloatArray
+    rate_rest: FloatArray = field(default_factory=lambda: np.zeros(6))
+    sigma_rest: FloatArray = field(default_factory=lambda: np.zeros(6))
+    shift_rest: FloatArray = field(default_factory=lambda: np.zeros(6))
 
 
 def extended_energy(
-    terms: ArmTerms, potential: float, z: FloatArray, shift: FloatArray
+    terms: ArmTerms,
+    potential: float,
+    z: FloatArray,
+    shift: FloatArray,
+    z_rest: FloatArray | None = None,
+    shift_rest: FloatArray | None = None,
 ) -> float:
-    """``W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z`` with ``w = xi + Lambda z`` (J).
+    """``W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z (+ 1/2 z_r^T Lambda_r z_r)`` (J),
+    ``w = xi + Lambda z (+ Lambda_r z_r)``.
 
     ``potential`` is ``V(g, g_t)``, the shaped potential against the target in use.
-    Kinetic part in joint form, ``1/2 (qd + J_b^-1 Lambda z)^T M (...)``, exact near singularities.
+    Kinetic part in joint form, ``1/2 (qd + J_b^-1 s)^T M (...)``, exact near singularities.
     """
-    qd_shift = terms.qd + terms.J_b_inv @ (shift * z)
-    return 0.5 * float(qd_shift @ terms.M @ qd_shift) + potential + 0.5 * float(z @ (shift * z))
+    s = shift * z
+    stored = 0.5 * float(z @ s)
+    if z_rest is not None and shift_rest is not None:
+        s_rest = shift_rest * z_rest
+        s = s + s_rest
+        stored += 0.5 * float(z_rest @ s_rest)
+    qd_shift = terms.qd + terms.J_b_inv @ s
+    return 0.5 * float(qd_shift @ terms.M @ qd_shift) + potential + stored
 
 
 def integral_term(
@@ -197,23 +298,39 @@ def integral_term(
     settings: IntegralSettings,
     z: FloatArray,
     saturated: bool,
+    z_rest: FloatArray | None = None,
 ) -> IntegralTerm:
-    """``u_I`` and ``z_dot`` at the current state (see the module docstring).
+    """``u_I`` and the integrators' rates at the current state (see the module docstring).
 
     Args:
         terms: arm terms; ``terms.C_t`` (task-space Coriolis) must be set.
-        target: the target in use ``g_t`` (for the gate and the energy).
+        target: the target in use ``g_t`` (for the gates and the energy).
         error: (6,) ``e(g, g_t)`` as the law uses it.
-        z: (6,) integrator state.
+        z: (6,) main integrator state.
         saturated: the previous torque command was clipped.
+        z_rest: (6,) at-rest integrator state (None: zeros).
     """
     if terms.C_t is None:
         raise ValueError(
             "integral action needs the task-space Coriolis matrix: compute_terms(..., coriolis=True)"
         )
+    zr = np.zeros(6) if z_rest is None else z_rest
     shift = integral_shift(settings, gains, check=False)
-    sigma = integral_gate(z, error, settings, terms.T_base_flange, target, saturated, terms.xi)
+    shift_r = rest_shift(settings, gains)
+    pose = terms.T_base_flange
+    sigma = integral_gate(z, error, settings, pose, target, saturated, terms.xi)
+    sigma_r = rest_gate(zr, error, settings, pose, target, saturated, terms.xi)
     rate = sigma * error
-    lz = shift * z
-    wrench = -(gyroscopic_matrix(terms.momentum) + terms.C_t + gains.Kd) @ lz - terms.Mt @ (shift * rate)
-    return IntegralTerm(wrench=np.asarray(wrench, dtype=np.float64), rate=rate, sigma=sigma, shift=shift)
+    rate_r = sigma_r * error
+    s = shift * z + shift_r * zr
+    s_dot = shift * rate + shift_r * rate_r
+    wrench = -(gyroscopic_matrix(terms.momentum) + terms.C_t + gains.Kd) @ s - terms.Mt @ s_dot
+    return IntegralTerm(
+        wrench=np.asarray(wrench, dtype=np.float64),
+        rate=rate,
+        sigma=sigma,
+        shift=shift,
+        rate_rest=rate_r,
+        sigma_rest=sigma_r,
+        shift_rest=shift_r,
+    )

@@ -84,12 +84,14 @@ class LawState:
             before the first step).
         z: (6,) the integral of the geometric error (torque drive, N s and N m s).
         saturated: the previous torque command was clipped (anti-windup).
+        z_rest: (6,) the at-rest integrator (torque drive, N s and N m s).
     """
 
     xi_ref: FloatArray = field(default_factory=lambda: np.zeros(6))
     Mt_prev: FloatArray | None = None
     z: FloatArray = field(default_factory=lambda: np.zeros(6))
     saturated: bool = False
+    z_rest: FloatArray = field(default_factory=lambda: np.zeros(6))
 
 
 @dataclass(frozen=True)
@@ -194,15 +196,16 @@ class ServoLaw:
         self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray, target_in_use: SE3
     ) -> tuple[Command, LawState]:
         u_i = np.zeros(6)
-        z_next = state.z
+        z_next, zr_next = state.z, state.z_rest
         it: IntegralTerm | None = None
         if self.uses_integral:
             error = geometric_error(terms.T_base_flange, target_in_use, self.gains)
             it = integral_term(
-                terms, target_in_use, error, self.gains, self.integral, state.z, state.saturated
+                terms, target_in_use, error, self.gains, self.integral, state.z, state.saturated, state.z_rest
             )
             u_i = it.wrench
             z_next = state.z + self.dt * it.rate
+            zr_next = state.z_rest + self.dt * it.rate_rest
         if self.pose_term:
             pc = pose_control(terms, target, self.gains, extra_wrench=dc + u_i)
         else:
@@ -227,7 +230,8 @@ class ServoLaw:
         if self.pose_term and target_in_use is not target:
             energy = terms.kinetic_energy + shaped_potential(terms.T_base_flange, target_in_use, self.gains)
         if it is not None:
-            energy = extended_energy(terms, energy - terms.kinetic_energy, state.z, it.shift)
+            potential = energy - terms.kinetic_energy
+            energy = extended_energy(terms, potential, state.z, it.shift, state.z_rest, it.shift_rest)
         cmd = Command(
             drive="torque",
             tau=clipped,
@@ -243,9 +247,10 @@ class ServoLaw:
             u_I=u_i,
             H_ext=energy,
         )
-        if fallback or not np.all(np.isfinite(z_next)):
+        if fallback or not (np.all(np.isfinite(z_next)) and np.all(np.isfinite(zr_next))):
             z_next = state.z if np.all(np.isfinite(state.z)) else np.zeros(6)
-        return cmd, LawState(state.xi_ref, state.Mt_prev, z_next, saturated)
+            zr_next = state.z_rest if np.all(np.isfinite(state.z_rest)) else np.zeros(6)
+        return cmd, LawState(state.xi_ref, state.Mt_prev, z_next, saturated, zr_next)
 
     def _velocity(
         self, terms: ArmTerms, target: SE3, state: LawState, dc: FloatArray, target_in_use: SE3
