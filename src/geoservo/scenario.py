@@ -290,9 +290,17 @@ def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:
 
     d = IntegralSettings()
     it = _table(t, "integral", "controller.")
-    keys = ("radius", "radius_rotation_deg", "limit_force", "limit_moment", "speed", "angular_speed")
-    _check_keys(it, set(keys), "controller.integral")
+    keys: tuple[str, ...] = ("radius", "radius_rotation_deg", "limit_force", "limit_moment", "speed")
+    keys += ("angular_speed", "rest_limit_force", "rest_limit_moment", "rest_radius")
+    keys += ("rest_radius_rotation_deg", "rest_speed", "rest_angular_speed")
+    _check_keys(it, {*keys, "Ki_rest"}, "controller.integral")
     kwargs: dict[str, Any] = {k: _number(it[k], f"controller.integral.{k}") for k in keys if k in it}
+    if "Ki_rest" in it:
+        v = it["Ki_rest"]
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            kwargs["Ki_rest"] = np.full(6, float(v))
+        else:
+            kwargs["Ki_rest"] = np.asarray(_floats(v, "controller.integral.Ki_rest", 6))
     if "Ki" in t:
         v = t["Ki"]
         if isinstance(v, int | float) and not isinstance(v, bool):

@@ -8,7 +8,13 @@ import pytest
 from tests.conftest import INITIAL_Q, TARGET_Q, random_configurations
 
 from geoservo.control import Gains, geometric_error
-from geoservo.control.integral import IntegralSettings, integral_gate, integral_shift
+from geoservo.control.integral import (
+    IntegralSettings,
+    integral_gate,
+    integral_shift,
+    rest_gate,
+    rest_shift,
+)
 from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import LawState, ServoLaw
 from geoservo.lie import SE3
@@ -90,52 +96,93 @@ def test_settings_validate_with_clear_messages() -> None:
     full_kd = Gains(Kd=np.full((6, 6), 0.1) + np.eye(6))
     with pytest.raises(ValueError, match="diagonal Kd"):
         ServoLaw(gains=full_kd, integral=IntegralSettings(Ki=np.ones(6)))
+    with pytest.raises(ValueError, match=r"controller\.integral\.Ki_rest"):
+        IntegralSettings(Ki_rest=np.array([1.0, 1.0, 1.0, 1.0, 1.0, np.nan]))
+    with pytest.raises(ValueError, match=r"controller\.integral\.rest_speed"):
+        IntegralSettings(rest_speed=0.0)
     assert not IntegralSettings(Ki=np.zeros(6)).enabled
+    np.testing.assert_array_equal(IntegralSettings(Ki=np.zeros(6)).rest_gains, 0.0)  # Ki = 0: both off
     assert not ServoLaw(integral=IntegralSettings(), drive="velocity").uses_integral
     np.testing.assert_allclose(
         integral_shift(IntegralSettings(Ki=np.full(6, 2.0)), Gains()), [0.1, 0.1, 0.1, 2.0, 2.0, 2.0]
     )
 
 
+def test_rest_gate_winds_only_near_the_target_at_rest_and_within_its_limit() -> None:
+    """The at-rest integrator: full rate at rest within rest_radius, none while moving faster
+    than rest_speed or beyond twice the radius, none past its limit; shrinking always free."""
+    s = IntegralSettings(Ki_rest=np.full(6, 10.0), rest_radius=0.01, rest_limit_force=2.0)
+    target = SE3.identity()
+    near = SE3.from_rt(np.eye(3), [0.005, 0.0, 0.0])
+    far = SE3.from_rt(np.eye(3), [0.05, 0.0, 0.0])
+    z = np.full(6, 0.01)
+    e = np.full(6, 0.1)
+    rest = np.zeros(6)
+    moving = np.array([10 * s.rest_speed, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(rest_gate(z, e, s, near, target, False, rest), 1.0)
+    assert np.all(rest_gate(z, e, s, near, target, False, moving) < 0.01)
+    np.testing.assert_array_equal(rest_gate(z, e, s, far, target, False, rest), 0.0)
+    np.testing.assert_array_equal(rest_gate(z, e, s, near, target, True, rest), 0.0)
+    at_limit = np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # |Ki_rest z|_v = 3 N > 2 N
+    np.testing.assert_array_equal(rest_gate(at_limit, e, s, near, target, False, rest), [0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(rest_gate(-z, e, s, far, target, True, moving), 1.0)  # shrinking
+    np.testing.assert_allclose(rest_shift(s, Gains()), [0.5, 0.5, 0.5, 10.0, 10.0, 10.0])
+
+
 def _closed_loop(
-    arm: ArmModel, law: ServoLaw, q0: np.ndarray, z0: np.ndarray, steps: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    arm: ArmModel,
+    law: ServoLaw,
+    q0: np.ndarray,
+    z0: np.ndarray,
+    steps: int,
+    zr0: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     sim = Simulator(PlantSettings(joint_damping=(0.0,) * 6))
     data = arm.create_data()
     target = forward_kinematics(arm, data, TARGET_Q)
     shift = integral_shift(law.integral, law.gains)
+    shift_r = rest_shift(law.integral, law.gains)
     sim.reset(q0)
-    state = LawState(z=z0)
-    W, diss, zs = [], [], []
+    state = LawState(z=z0, z_rest=np.zeros(6) if zr0 is None else zr0)
+    W, diss, zs, zrs = [], [], [], []
     for _ in range(steps):
         js = sim.joint_state()
         terms = compute_terms(arm, data, js.q, js.qd, coriolis=True)
         cmd, state_next = law.step(terms, target, state)
-        w = terms.xi + shift * state.z
+        w = terms.xi + shift * state.z + shift_r * state.z_rest
         W.append(cmd.H_ext)
         diss.append(-float(w @ law.gains.Kd @ w))
         zs.append(state.z)
+        zrs.append(state.z_rest)
         state = state_next
         sim.set_torque(cmd.tau)
         sim.advance(law.dt)
     sim.close()
-    return np.array(W), np.array(diss), np.array(zs)
+    return np.array(W), np.array(diss), np.array(zs), np.array(zrs)
 
 
 def test_extended_energy_never_increases_along_the_simulated_closed_loop(arm: ArmModel) -> None:
-    """Exact model, no friction: W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z never rises and
-    dW/dt = -w^T K_d w with the gate open (finite differences along the MuJoCo run),
-    with the integrator started away from zero so that every term of u_I matters."""
-    integral = IntegralSettings(  # gate always open: the balance is an equality
-        Ki=np.array([3.0, 3.0, 3.0, 1.0, 1.0, 1.0]),
-        radius=10.0,
+    """Exact model, no friction: W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z + 1/2 z_r^T Lambda_r z_r
+    never rises and dW/dt = -w^T K_d w with both gates open (finite differences along the
+    MuJoCo run), with both integrators started away from zero so that every term of u_I matters."""
+    integral = IntegralSettings(  # gates always open: the balance is an equality
+        Ki=np.array([1.5, 1.5, 1.5, 0.5, 0.5, 0.5]),  # the two together: 3 / 1 (the zero-order
+        radius=10.0,  # hold's error grows with the total gain)
         radius_rotation_deg=1000.0,
         speed=1e6,
         angular_speed=1e6,
+        Ki_rest=np.array([1.5, 1.5, 1.5, 0.5, 0.5, 0.5]),
+        rest_radius=10.0,
+        rest_radius_rotation_deg=1000.0,
+        rest_speed=1e6,
+        rest_angular_speed=1e6,
+        rest_limit_force=1e3,
+        rest_limit_moment=1e3,
     )
     law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
     z0 = np.array([0.5, -0.3, 0.4, 0.05, -0.05, 0.02])
-    W, diss, zs = _closed_loop(arm, law, INITIAL_Q["pose1"], z0, 1500)
+    zr0 = np.array([-0.1, 0.2, 0.1, -0.02, 0.03, 0.01])
+    W, diss, zs, zrs = _closed_loop(arm, law, INITIAL_Q["pose1"], z0, 1500, zr0)
     dt = law.dt
     assert W[-1] < 0.5 * W[0]
     assert np.diff(W).max() < 1e-7 * W[0]
@@ -144,18 +191,29 @@ def test_extended_energy_never_increases_along_the_simulated_closed_loop(arm: Ar
     # the torque is held over each 1 ms step (zero-order hold): agreement to O(dt)
     assert err.max() < 1e-2 * np.abs(diss).max()
     assert np.median(err) < 3e-3 * np.abs(diss).max()
-    assert np.abs(zs[-1] - z0).max() > 0.1  # the integrator did move
+    assert np.abs(zs[-1] - z0).max() > 0.1  # the integrators did move
+    assert np.abs(zrs[-1] - zr0).max() > 0.1
 
 
 def test_gate_keeps_the_energy_non_increasing_when_it_closes(arm: ArmModel) -> None:
-    """Default speed gate, a small region and a low force limit (the gate closes on growing
-    components): W still never rises."""
-    integral = IntegralSettings(Ki=np.full(6, 2.0), radius=0.05, radius_rotation_deg=5.0, limit_force=2.0)
+    """Default speed gates, small regions and low force limits (the main gate closes on growing
+    components; the at-rest one, far from the target, lets its non-zero start only shrink):
+    W still never rises."""
+    integral = IntegralSettings(
+        Ki=np.full(6, 2.0),
+        radius=0.05,
+        radius_rotation_deg=5.0,
+        limit_force=2.0,
+        Ki_rest=np.full(6, 10.0),
+        rest_limit_force=1.0,
+    )
     law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
     z0 = np.array([0.2, 0.1, -0.1, 0.02, 0.0, -0.02])
-    W, _, zs = _closed_loop(arm, law, INITIAL_Q["pose3"], z0, 1000)
+    zr0 = np.array([0.05, -0.05, 0.02, 0.01, 0.0, 0.01])
+    W, _, zs, zrs = _closed_loop(arm, law, INITIAL_Q["pose3"], z0, 1000, zr0)
     assert np.diff(W).max() < 1e-7 * W[0]
     assert np.linalg.norm(2.0 * zs[:, :3], axis=1).max() < 2.0 + 0.05  # the force limit holds
+    assert np.linalg.norm(10.0 * zrs[:, :3], axis=1).max() < 1.0 + 0.05
 
 
 def test_the_integrator_runs_on_the_error_to_the_target_in_use(arm: ArmModel) -> None:

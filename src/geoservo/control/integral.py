@@ -8,43 +8,60 @@ spring ``K_p`` can only hold at an offset (20 % of the xArm6's weight against
 The law (a PID passivity-based controller in the line of Ortega, van der
 Schaft, Castanos and Astolfi; integral action on the non-passive output
 ``e`` made passive through a shifted velocity, cf. Donaire & Junco 2009,
-Romero, Donaire & Ortega 2013). State ``z`` (6,), the integral of the
-geometric error ``e = e(g, g_t)`` against the target in use ``g_t``
-(the taught pose, or in ``hybrid`` the filtered target estimate ``g_hat``):
+Romero, Donaire & Ortega 2013). Two integrator states on the geometric error
+``e = e(g, g_t)`` against the target in use ``g_t`` (the taught pose, or in
+``hybrid`` the filtered target estimate ``g_hat``): the main one ``z`` (6,)
+and the at-rest one ``z_r`` (6,), each with its own diagonal gain and gate:
 
-    z_dot = sigma * e                                   (component-wise gate sigma in [0, 1])
-    Lambda = K_d^-1 K_i                                 (diagonal; Lambda z is a twist)
-    w = xi + Lambda z                                   (shifted twist)
-    u_I = -(p^x + C_t + K_d) Lambda z - Mt Lambda z_dot  (added to u_ES + u_DI)
+    z_dot = sigma * e,   z_r_dot = sigma_r * e          (component-wise gates in [0, 1])
+    Lambda = K_d^-1 K_i,  Lambda_r = K_d^-1 K_i,rest     (diagonal; Lambda z is a twist)
+    s = Lambda z + Lambda_r z_r                          (the velocity shift)
+    w = xi + s                                           (shifted twist)
+    u_I = -(p^x + C_t + K_d) s - Mt s_dot                (added to u_ES + u_DI)
 
 where ``C_t = J_b^-T (C - M J_b^-1 J_b_dot) J_b^-1`` (``ArmTerms.C_t``) is the task-space
 Coriolis matrix (``Mt_dot - 2 C_t`` skew) and ``p^x`` the gyroscopic matrix
-(eq. es-final). ``K_d Lambda z = K_i z`` is the plain integral term; the
-other parts keep the energy balance exact.
+(eq. es-final). ``K_d s = K_i z + K_i,rest z_r`` is the plain integral term;
+the other parts keep the energy balance exact.
+
+Why two: the main integrator carries the whole residual wrench (gravity
+model errors, payloads: up to ``limit_force``), with a gain low enough not
+to ring in the heavy task directions (``Mt Lambda`` adds stiffness, not
+damping). Under Coulomb joint friction the arm sticks a millimetre or a few
+tenths of a degree from the target, where ``e`` is too small for that gain to
+reach the breakaway torque in reasonable time. The at-rest integrator has
+higher gains (by default 10x in force, 2x in moment) but winds only within ``rest_radius`` of the target and
+while the arm is at rest (``rest_speed``), and it is bounded
+(``rest_limit_force``, ``rest_limit_moment``: the friction it can take, and
+the largest velocity kick ``K_d^-1 K_i,rest z_r`` its unwinding can give).
 
 Energy argument. With the plant equal to the model, the extended energy
 
-    W = 1/2 w^T Mt w + V(g, g_t) + 1/2 z^T Lambda z
+    W = 1/2 w^T Mt w + V(g, g_t) + 1/2 z^T Lambda z + 1/2 z_r^T Lambda_r z_r
 
-(``V`` the shaped potential of eq. hd-desired; ``W = H_d`` when ``z = 0``)
+(``V`` the shaped potential of eq. hd-desired; ``W = H_d`` when ``z = z_r = 0``)
 obeys, along the closed loop ``Mt xi_dot + C_t xi = u_ES + u_DI + u_I`` (net of
-gravity):
+gravity), i.e. ``Mt w_dot + C_t w = -p^x w - e - K_d w``:
 
-    dW/dt = -w^T K_d w - sum_i (1 - sigma_i) lambda_i z_i e_i  <=  -w^T K_d w  <=  0,
+    dW/dt = -w^T K_d w - sum_i (1 - sigma_i) lambda_i z_i e_i
+                       - sum_i (1 - sigma_r,i) lambda_r,i z_r,i e_i  <=  -w^T K_d w  <=  0,
 
-because the gate only ever closes (``sigma_i < 1``) on a component that is
+because each gate only ever closes (``sigma < 1``) on a component that is
 growing (``z_i e_i >= 0``); a shrinking component always integrates at full
-rate. So ``W`` never increases, and by LaSalle (``w = 0`` and ``z`` constant
-imply ``e = 0``, the same argument as Theorem 1) the arm comes to rest at
-``g_t`` with ``z`` constant. Under a model error that leaves a constant
-residual wrench ``d`` near the target, the rest point is ``e = 0`` with
-``K_i z = d``: the integrator, not the spring, carries ``d``.
+rate. So ``W`` never increases, and by LaSalle (``w = 0`` and ``z``, ``z_r``
+constant imply ``e = 0``, the same argument as Theorem 1) the arm comes to rest at
+``g_t``. Under a model error that leaves a constant residual wrench ``d`` near
+the target, the rest point is ``e = 0`` with ``K_i z + K_i,rest z_r = d``: the
+integrators, not the spring, carry ``d``. (Under model error or friction ``W``
+is not exactly non-increasing: the plant's energy is not the model's.)
 
-Anti-windup (the gate): a component stops growing while the torque command
-was clipped at the previous step, while the integral wrench ``K_i z`` of its
-block (force or moment) is at its limit, and outside a region around the
-target (full rate within ``radius``, none beyond twice it); it grows slowly
-while the arm moves fast (factor ``1 / (1 + (|v| / speed)^2)``), so that it
+Anti-windup (the gates): a component stops growing while the torque command
+was clipped at the previous step, while the integral wrench of its block
+(force or moment) is at its limit, and outside a region around the target
+(full rate within ``radius``, none beyond twice it; ``rest_radius`` for the
+at-rest one); it grows slowly while the arm moves (factor
+``1 / (1 + (|v| / speed)^2) / (1 + (|w| / angular_speed)^2)``, with
+``rest_speed`` and ``rest_angular_speed`` for the at-rest one), so that it
 winds on the offset where the arm settles, not on the transient. It keeps
 shrinking freely: that is what keeps ``dW/dt <= 0`` above.
 
@@ -237,7 +254,8 @@ def rest_gate(
 ) -> FloatArray:
     """``sigma_rest`` (6,) in [0, 1] of the at-rest integrator: the rules of
     :func:`integral_gate` with the ``rest_*`` region, speeds and limits."""
-    grow = 0.0 if saturated else _region(pose, target, settings.rest_radius, settings.rest_radius_rotation_deg)
+    region = _region(pose, target, settings.rest_radius, settings.rest_radius_rotation_deg)
+    grow = 0.0 if saturated else region
     grow *= _speed_factor(xi, settings.rest_speed, settings.rest_angular_speed)
     limits = (settings.rest_limit_force, settings.rest_limit_moment)
     return _finish_gate(grow, z_rest, error, settings.rest_gains, *limits)
