@@ -117,7 +117,7 @@ class IntegralSettings:
         rest_angular_speed: (rad/s), see ``rest_speed``.
     """
 
-    Ki: FloatArray = field(default_factory=lambda: np.array([1.5, 1.5, 1.5, 4.0, 4.0, 4.0]))
+    Ki: FloatArray = field(default_factory=lambda: np.array([1.5, 1.5, 1.5, 2.0, 2.0, 2.0]))
     radius: float = 0.5
     radius_rotation_deg: float = 45.0
     limit_force: float = 40.0
