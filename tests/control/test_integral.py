@@ -19,6 +19,7 @@ from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import LawState, ServoLaw
 from geoservo.lie import SE3
 from geoservo.robot import ArmModel, compute_terms, forward_kinematics
+from geoservo.scenario import ScenarioError, parse_scenario
 from geoservo.sim import PlantSettings, Simulator
 
 
@@ -231,3 +232,19 @@ def test_the_integrator_runs_on_the_error_to_the_target_in_use(arm: ArmModel) ->
     np.testing.assert_allclose(to_estimate.z, law.dt * e_estimate)
     # the extended energy is measured against the target in use too (z = 0: W = V(g, g_t))
     assert cmd.H_ext == pytest.approx(shaped_potential(terms.T_base_flange, estimate, law.gains))
+
+
+def test_at_rest_keys_parse_from_a_scenario_with_clear_errors() -> None:
+    """``[controller.integral] Ki_rest`` (6 values or one number) and the ``rest_*`` keys."""
+    pose1 = {"name": "pose1", "q": INITIAL_Q["pose1"].tolist()}
+    base = {"target": {"q": TARGET_Q.tolist()}, "initial": [pose1]}
+    s = parse_scenario(base).controller.integral
+    np.testing.assert_allclose(s.Ki_rest, IntegralSettings().Ki_rest)
+    table = {"Ki_rest": 2.0, "rest_limit_force": 5.0, "rest_radius": 0.02, "rest_speed": 0.001}
+    s = parse_scenario({**base, "controller": {"integral": table}}).controller.integral
+    np.testing.assert_allclose(s.Ki_rest, 2.0)
+    assert (s.rest_limit_force, s.rest_radius, s.rest_speed) == (5.0, 0.02, 0.001)
+    with pytest.raises(ScenarioError, match=r"controller\.integral\.Ki_rest"):
+        parse_scenario({**base, "controller": {"integral": {"Ki_rest": [1, 2, 3]}}})
+    with pytest.raises(ScenarioError, match=r"controller\.integral\.rest_radius"):
+        parse_scenario({**base, "controller": {"integral": {"rest_radius": 0}}})
