@@ -30,7 +30,7 @@ to ring in the heavy task directions (``Mt Lambda`` adds stiffness, not
 damping). Under Coulomb joint friction the arm sticks a millimetre or a few
 tenths of a degree from the target, where ``e`` is too small for that gain to
 reach the breakaway torque in reasonable time. The at-rest integrator has
-higher gains (by default 10x in force, 2x in moment) but winds only within ``rest_radius`` of the target and
+higher gains (by default 10x in force, 4x in moment) but winds only within ``rest_radius`` of the target and
 while the arm is at rest (``rest_speed``), and it is bounded
 (``rest_limit_force``, ``rest_limit_moment``: the friction it can take, and
 the largest velocity kick ``K_d^-1 K_i,rest z_r`` its unwinding can give).
