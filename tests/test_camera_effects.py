@@ -23,7 +23,7 @@ def test_latency_renders_the_pose_of_latency_ago_and_leaves_the_physics_alone() 
             place_feature(sim, scenario, np.asarray(scenario.target_q))  # the arm at rest there
             sim.set_body_velocity(TWIST)
         qs = {}
-        for k in range(100):  # 0.1 s at 1 ms
+        for _ in range(100):  # 0.1 s at 1 ms
             lagging.advance(0.001)
             plain.advance(0.001)
             qs[round(lagging.time, 6)] = lagging.data.qpos.copy()
@@ -58,5 +58,5 @@ def test_hand_eye_error_is_what_the_controller_believes() -> None:
     s = parse_scenario({**base, "camera": {"hand_eye_error": {"xyz": [0.002, 0, -0.001]}, "latency_ms": 33}})
     assert s.camera.latency_ms == 33.0
     np.testing.assert_allclose(s.camera.hand_eye_error.translation, [0.002, 0.0, -0.001])
-    with pytest.raises(ScenarioError, match="camera.latency_ms"):
+    with pytest.raises(ScenarioError, match=r"camera\.latency_ms"):
         parse_scenario({**base, "camera": {"latency_ms": -1}})
