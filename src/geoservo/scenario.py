@@ -15,7 +15,8 @@ Sections and keys (defaults in :class:`Scenario` and the settings classes):
 ``[controller.classical] gain, interaction, corners, pose, dense_stride, dense_smoothing_px,
 dense_max_jump`` (modes pbvs, ibvs, dense_depth);
 ``[controller.integral] radius, radius_rotation_deg, limit_force, limit_moment, speed,
-angular_speed``;
+angular_speed, Ki_rest, rest_limit_force, rest_limit_moment, rest_radius, rest_radius_rotation_deg,
+rest_speed, rest_angular_speed``;
 ``[run] max_time, tol_geodesic, tol_position, tol_rotation_deg, snapshot_steps``;
 ``[scene] plate_size, hole_size, plate_thickness, plate_distance,
 backing_distance, backing_size, feature_pose, feature_offset, from_depth`` (a recorded depth frame
