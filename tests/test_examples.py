@@ -130,3 +130,17 @@ def test_baselines_table_prints_a_row_per_mode_and_pose() -> None:
     for r in rows:
         assert r[3].strip() == "NO" and float(r[4]) == pytest.approx(1.0, abs=0.05)  # 1 s: not there yet
         assert float(r[5]) < 249.0  # moved towards the target from 249 mm
+
+
+@pytest.mark.slow
+def test_robustness_matrix_converges_under_an_unknown_payload() -> None:
+    out = subprocess.run(
+        [sys.executable, str(EXAMPLES / "robustness_matrix.py"), "payload", "pose", "--poses", "pose1",
+         "--max-time", "10"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    (line,) = out.stdout.strip().splitlines()
+    m = re.search(r"stop rule (met|not met) .* final ([0-9.]+) mm ([0-9.]+) deg", line)
+    assert m is not None, line
+    assert m.group(1) == "met" and float(m.group(2)) < 1.0 and float(m.group(3)) < 0.1, line
