@@ -15,12 +15,13 @@ from geoservo.sweep.runner import run_sweep
 
 def sweep_benchmarks(config: SweepConfig, workers: tuple[int, ...] = (1, 2)) -> list[dict[str, Any]]:
     """Rows in the ``geoservo bench`` layout: pairs per minute per worker count (peer: 1 worker),
-    and the median wall time of one pair against one pose of ``run_experiment`` on the base."""
+    and per controller the median wall time of a pair (the first three trials) against the same
+    trials run cold through ``run_experiment`` (what one ``geoservo run`` pose costs)."""
     from geoservo.experiment import run_experiment
 
     rows: list[dict[str, Any]] = []
     per_minute: dict[int, float] = {}
-    walls: list[float] = []
+    walls: dict[tuple[str, int], float] = {}
     for n in workers:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -28,7 +29,7 @@ def sweep_benchmarks(config: SweepConfig, workers: tuple[int, ...] = (1, 2)) -> 
             wall = time.perf_counter() - t0
         per_minute[n] = 60.0 * len(result) / wall
         if n == 1:
-            walls = [float(r["wall_s"]) for r in result if r["wall_s"] == r["wall_s"]]
+            walls = {(r["controller"], r["trial"]): float(r["wall_s"]) for r in result}
     for n in workers:
         rows.append(
             {
@@ -40,19 +41,27 @@ def sweep_benchmarks(config: SweepConfig, workers: tuple[int, ...] = (1, 2)) -> 
                 "pairs_per_minute": per_minute[n],
             }
         )
-    t0 = time.perf_counter()
-    run_experiment(config.base)
-    one_pose = time.perf_counter() - t0
-    pair = statistics.median(walls) if walls else float("nan")
-    rows.append(
-        {
-            "name": "one sweep pair (trial x controller, in a warm worker)",
-            "median_ms": 1e3 * pair,
-            "peer": "one geoservo run pose of the base (cold: model, simulator, renderer)",
-            "peer_median_ms": 1e3 * one_pose,
-            "ratio": one_pose / pair,
-        }
-    )
+    from geoservo.sweep.sampling import draw_trials
+    from geoservo.sweep.trial import trial_scenario
+
+    trials = draw_trials(config)[:3]
+    for controller in config.controllers:
+        ours = [w for (c, i), w in walls.items() if c == controller and i < len(trials)]
+        peer = []
+        for trial in trials:  # the same trials, each a cold geoservo run (model, simulator, renderer)
+            t0 = time.perf_counter()
+            run_experiment(trial_scenario(config, trial, controller))
+            peer.append(time.perf_counter() - t0)
+        pair, one_pose = statistics.median(ours), statistics.median(peer)
+        rows.append(
+            {
+                "name": f"one sweep pair, {controller} (in a warm worker)",
+                "median_ms": 1e3 * pair,
+                "peer": f"the same trial as one geoservo run pose, {controller} (cold)",
+                "peer_median_ms": 1e3 * one_pose,
+                "ratio": one_pose / pair,
+            }
+        )
     return rows
 
 
