@@ -13,6 +13,9 @@ import pytest
 
 from geoservo import plots
 
+#: the figures are drawn from simulated runs (a module fixture): end to end
+pytestmark = pytest.mark.slow
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 T = 50
 K = 5

@@ -193,6 +193,7 @@ def test_view_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixt
     assert "not a Rerun recording" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_run_and_servo_record_with_the_rerun_flag(tmp_path: Path) -> None:
     """``--rerun FILE`` on both front doors: one series row per camera frame of the run."""
     from rerun.chunk import RrdReader
