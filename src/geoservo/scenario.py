@@ -321,6 +321,13 @@ def _classical(t: Mapping[str, Any]) -> ClassicalSettings:
         raise ScenarioError(str(exc)) from exc
 
 
+def _six(value: Any, where: str) -> np.ndarray:
+    """Six gains: one number for all, or a list of six."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return np.full(6, float(value))
+    return np.asarray(_floats(value, where, 6))
+
+
 def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:
     """``[controller] Ki`` and ``[controller.integral]``: the integral action (torque drive)."""
     from geoservo.control.integral import integral_shift
@@ -333,19 +340,8 @@ def _integral(t: Mapping[str, Any], gains: Gains) -> IntegralSettings:
     _check_keys(it, {*keys, "Ki_rest"}, "controller.integral")
     kwargs: dict[str, Any] = {k: _number(it[k], f"controller.integral.{k}") for k in keys if k in it}
     if "Ki_rest" in it:
-        v = it["Ki_rest"]
-        if isinstance(v, int | float) and not isinstance(v, bool):
-            kwargs["Ki_rest"] = np.full(6, float(v))
-        else:
-            kwargs["Ki_rest"] = np.asarray(_floats(v, "controller.integral.Ki_rest", 6))
-    if "Ki" in t:
-        v = t["Ki"]
-        if isinstance(v, int | float) and not isinstance(v, bool):
-            kwargs["Ki"] = np.full(6, float(v))
-        else:
-            kwargs["Ki"] = np.asarray(_floats(v, "controller.Ki", 6))
-    else:
-        kwargs["Ki"] = d.Ki
+        kwargs["Ki_rest"] = _six(it["Ki_rest"], "controller.integral.Ki_rest")
+    kwargs["Ki"] = _six(t["Ki"], "controller.Ki") if "Ki" in t else d.Ki
     try:
         settings = IntegralSettings(**kwargs)
         integral_shift(settings, gains)
