@@ -303,7 +303,7 @@ def run_servo(
                     on_frame(frame_index, run)
                 frame_index += 1
                 next_frame += frame_period
-                if image_term is None and stop.converged(dist):
+                if image_term is None and remaining is None and stop.converged(dist):
                     run.converged = True
                     break
                 if (
