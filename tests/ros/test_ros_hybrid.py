@@ -11,11 +11,12 @@ import pytest
 
 pytest.importorskip("rclpy", reason="rclpy not installed (extra [ros])")
 
-from tests.ros.ros_system import running, wait_for
+from tests.ros.ros_system import REAL_TIME, running, wait_for
 
 pytestmark = pytest.mark.slow
 
 
+@REAL_TIME
 def test_hybrid_node_converges_and_records_its_runs_to_rerun(tmp_path: Path) -> None:
     pytest.importorskip("rerun", reason="rerun-sdk not installed (extra [viewer])")
     pytest.importorskip("datafusion", reason="rerun-sdk[catalog] not installed (extra [viewer])")
