@@ -33,11 +33,11 @@ from __future__ import annotations
 import os
 import tempfile
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import IO, TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -350,34 +350,29 @@ def _intrinsic_arrays(intrinsics: CameraIntrinsics) -> dict[str, Any]:
     }
 
 
-def atomic_savez(path: str | Path, arrays: Mapping[str, Any]) -> Path:
-    """``np.savez_compressed`` to a temporary file in the same folder, then rename onto ``path``."""
+def _atomic(path: str | Path, write: Callable[[IO[bytes]], object]) -> Path:
+    """Call ``write`` on a temporary file in ``path``'s folder, then rename it onto ``path``."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            write(fh)
         os.replace(tmp, out)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return out
+
+
+def atomic_savez(path: str | Path, arrays: Mapping[str, Any]) -> Path:
+    """``np.savez_compressed`` to a temporary file in the same folder, then rename onto ``path``."""
+    return _atomic(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Write ``text`` to a temporary file in the same folder, then rename it onto ``path``."""
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    return _atomic(path, lambda fh: fh.write(text.encode()))
 
 
 def write_target(

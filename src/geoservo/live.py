@@ -64,6 +64,7 @@ from geoservo.pipeline import (
     guard_summary,
     place_feature,
     servo_runs,
+    startup_check,
     teaching_from_target,
     write_outputs,
 )
@@ -187,8 +188,6 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
         MissingExtraError: a vendor SDK is not installed.
         HardwareError: the arm or camera failed.
     """
-    from geoservo.pipeline import _startup_check
-
     hooks = hooks or Hooks()
     scenario = load_scenario(opts.scenario)
     model = ArmModel.build(scenario.model)
@@ -223,7 +222,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
         with camera, arm:
             if safety is not None:
                 kin = model.create_data()
-                _startup_check(arm, lambda q: forward_kinematics(model, kin, q).matrix, safety)
+                startup_check(arm, lambda q: forward_kinematics(model, kin, q).matrix, safety)
             for _ in range(warmup):
                 camera.read_depth()
             js = arm.read_joint_state()

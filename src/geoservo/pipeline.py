@@ -504,7 +504,7 @@ class RunOutcome:
         )
 
 
-def _startup_check(backend: Any, fk: Callable[[FloatArray], FloatArray], safety: SafetyConfig) -> float:
+def startup_check(backend: Any, fk: Callable[[FloatArray], FloatArray], safety: SafetyConfig) -> float:
     """Refuse when the model's TCP (FK x the TCP offset) and ``get_position`` disagree."""
     js = backend.read_joint_state()
     T_model = fk(js.q) @ backend.T_flange_tcp
@@ -572,7 +572,7 @@ def _one_run(
         with sigterm_stops(), camera, guard if guard is not None else session.arm:
             if session.startup_check:
                 assert safety is not None
-                _startup_check(session.arm, fk, safety)
+                startup_check(session.arm, fk, safety)
             image_term = controller.image_term(teaching)
             if observer is not None:
                 observer.watch(image_term)
@@ -758,6 +758,7 @@ __all__ = [
     "place_feature",
     "servo_runs",
     "sigterm_stops",
+    "startup_check",
     "teach_in_simulator",
     "teaching_from_target",
     "trajectories",

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -26,6 +27,8 @@ import numpy as np
 
 from geoservo.files import atomic_write_text
 from geoservo.results import write_summary
+
+log = logging.getLogger(__name__)
 
 #: the columns that are measured, not determined by the sweep file
 MEASURED = ("wall_s", "compute_ms_median")
@@ -109,8 +112,6 @@ def write_report(out: Path, rows: Sequence[dict[str, Any]], config: Any) -> list
 
     A failing figure is logged and skipped (the table and the summary are never lost to it).
     """
-    import logging
-
     atomic_write_text(out / "trials.csv", table_csv(rows))
     content = {
         "name": config.name,
@@ -126,7 +127,7 @@ def write_report(out: Path, rows: Sequence[dict[str, Any]], config: Any) -> list
 
         written.extend(write_figures(rows, config.controllers, out / "figures"))
     except Exception as exc:  # figures are a convenience
-        logging.getLogger(__name__).warning("sweep figures failed: %s", exc)
+        log.warning("sweep figures failed: %s", exc)
     return written
 
 

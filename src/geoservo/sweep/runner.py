@@ -145,16 +145,11 @@ def run_sweep(
     if scheduler is not None:
         _run_dask(config, todo, scheduler, finished)
     elif workers == 1:
-        _init_worker_main()
         for trial, controller in todo:
             finished(_task(config, trial, controller))
     else:
         _run_processes(config, todo, workers, finished)
     return load_rows(out)
-
-
-def _init_worker_main() -> None:
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _run_processes(
