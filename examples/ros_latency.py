@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from geoservo.ros.node import ServoNode, parameters
@@ -45,7 +45,7 @@ def measure(mode: str, seconds: float, folder: Path, domain: int) -> dict[str, A
     plant = SimPlant(plant_node, scenario, target_q + OFFSET, target_q, folder)
     target = plant.start()
     node = ServoNode(context=context, parameter_overrides=parameters(
-        {"target": str(target), "controller.mode": mode, "safety.watchdog_periods": 50.0}
+        {"target": str(target), "controller.mode": mode}
     ))  # fmt: skip
     reads: dict[int, tuple[float, float]] = {}  # frame index -> (read time, stamp)
     depth = node.inputs.depth
@@ -56,7 +56,9 @@ def measure(mode: str, seconds: float, folder: Path, domain: int) -> dict[str, A
         return frame
 
     node.inputs.depth = depth_read  # type: ignore[method-assign]
-    executor = MultiThreadedExecutor(num_threads=3, context=context)
+    # one executor thread: rclpy 9.1's MultiThreadedExecutor spins hot (rclpy#1452) and
+    # starves the loop and plant threads of the GIL
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     executor.add_node(plant_node)
     spin = threading.Thread(target=executor.spin, daemon=True)

@@ -12,6 +12,7 @@ from hypothesis.extra.numpy import arrays
 
 from geoservo.hardware.errors import SafetyError, UnsafeCommandError, WatchdogTripped
 from geoservo.hardware.safety import (
+    DEPTH_WATCHDOG,
     SafetyConfig,
     SafetyMonitor,
     Watchdog,
@@ -380,15 +381,17 @@ def test_monitor_watchdogs() -> None:
     clock.t += 0.055
     with pytest.raises(
         WatchdogTripped, match="loop-period watchdog tripped: last fed 55 ms ago, limit 50 ms"
-    ):
+    ) as loop_trip:
         mon.filter(np.zeros(6))
+    assert loop_trip.value.watchdog == "loop-period watchdog"
     mon.reset()
     mon.feed_depth(index=1)
     clock.t += 0.3
     mon.feed_depth(index=1)  # same frame again: not fresh
     clock.t += 0.3
-    with pytest.raises(WatchdogTripped, match="depth"):
+    with pytest.raises(WatchdogTripped, match="depth") as depth_trip:
         mon.check_watchdogs()
+    assert depth_trip.value.watchdog == DEPTH_WATCHDOG  # which stream went quiet, for the caller
     mon.feed_depth(index=2)
     mon.check_watchdogs()
 

@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from geoservo.ros.sim_plant import SimPlant
@@ -25,14 +24,8 @@ from geoservo.scenario import load_scenario
 
 #: start offset from the taught joint angles (rad): about 3 cm and 4 degrees at the flange
 OFFSET = np.array([0.04, -0.03, 0.03, 0.04, -0.03, 0.04])
-#: wide enough for this 2-core machine, where the simulated plant thread shares the GIL with the
-#: node (it stalled 300-1600 ms at times and the runs restarted on stale input)
-INPUT_TIMEOUT_MS = 1000.0
-#: the closed-loop node tests in real time: run, reported, not gating. The in-process node
-#: stalled 0.5-1.6 s at times on this 2-core machine (the plant thread and the node share
-#: one interpreter), its runs then restart on stale input: they passed in 4 s on some tries
-#: and failed on others, on the same commit (issue 12 left open for it)
-REAL_TIME = pytest.mark.xfail(strict=False, reason="real-time node test, flaky on this machine (issue 12)")
+#: the node's input timeout in these tests: the scenario's default (``safety.depth_timeout_ms``)
+INPUT_TIMEOUT_MS = 250.0
 #: a ROS domain per system started: two systems of one process never hear each other
 DOMAINS = itertools.count(100 + (os.getpid() % 20) * 5)
 
@@ -67,7 +60,7 @@ def running(folder: Path, mode: str = "pose", **params: Any) -> Iterator[tuple[A
     )
     plant.diagnostics = diagnostics  # type: ignore[attr-defined]
     node = None
-    executor = MultiThreadedExecutor(num_threads=3, context=context)
+    executor = SingleThreadedExecutor(context=context)
     spin = threading.Thread(target=executor.spin, name="executor", daemon=True)
     try:
         plant.start()
@@ -78,7 +71,6 @@ def running(folder: Path, mode: str = "pose", **params: Any) -> Iterator[tuple[A
                 "scenario": "paper",
                 "controller.mode": mode,
                 "input_timeout_ms": INPUT_TIMEOUT_MS,
-                "safety.watchdog_periods": 50.0,  # a loaded CI machine stalls the loop by tens of ms
                 **params,
             }),
         )  # fmt: skip

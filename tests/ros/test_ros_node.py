@@ -22,7 +22,7 @@ from sensor_msgs.msg import Image, JointState
 from std_srvs.srv import Trigger
 
 from geoservo.ros.sim_plant import JOINTS, SimPlant
-from tests.ros.ros_system import INPUT_TIMEOUT_MS, REAL_TIME, running, wait_for
+from tests.ros.ros_system import INPUT_TIMEOUT_MS, running, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -33,7 +33,6 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, SimP
         yield parts
 
 
-@REAL_TIME
 def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant, Node]) -> None:
     node, plant, _ = system
     p0, _ = plant.errors()
@@ -69,7 +68,6 @@ def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant
     assert 0.5 * period < float(np.median(np.diff(stamps))) < 2.0 * period
 
 
-@REAL_TIME
 def test_bad_messages_are_refused_with_a_log_line_and_a_zero_twist(
     system: tuple[Any, SimPlant, Node], capfd: pytest.CaptureFixture[str]
 ) -> None:

@@ -134,4 +134,13 @@ class UnsafeCommandError(SafetyError):
 
 
 class WatchdogTripped(SafetyError):  # noqa: N818 (the name the project uses)
-    """A watchdog expired: a data stream went stale or the loop overran its period."""
+    """A watchdog expired: a data stream went stale or the loop overran its period.
+
+    Attributes:
+        watchdog: the name of the watchdog that tripped (``"depth watchdog"``,
+            ``"loop-period watchdog"``; empty if not told).
+    """
+
+    def __init__(self, message: str, watchdog: str = "") -> None:
+        super().__init__(message)
+        self.watchdog = watchdog

@@ -35,6 +35,9 @@ from numpy.typing import ArrayLike
 from geoservo._types import FloatArray
 from geoservo.hardware.errors import UnsafeCommandError, WatchdogTripped
 
+#: the name of the depth-frame watchdog (:attr:`WatchdogTripped.watchdog` when it trips)
+DEPTH_WATCHDOG = "depth watchdog"
+
 
 @dataclass(frozen=True)
 class WorkspaceBox:
@@ -498,7 +501,7 @@ class Watchdog:
         if age > self.timeout_ms:
             what = "last fed" if self._fed else "started (never fed)"
             raise WatchdogTripped(
-                f"{self.name} tripped: {what} {age:.0f} ms ago, limit {self.timeout_ms:.0f} ms"
+                f"{self.name} tripped: {what} {age:.0f} ms ago, limit {self.timeout_ms:.0f} ms", self.name
             )
 
 
@@ -535,7 +538,7 @@ class SafetyMonitor:
         self.joint_limits = joint_limits
         self.previous = np.zeros(6)
         self._previous_t: float | None = None
-        self.depth_watchdog = Watchdog(config.depth_timeout_ms, clock, name="depth watchdog")
+        self.depth_watchdog = Watchdog(config.depth_timeout_ms, clock, name=DEPTH_WATCHDOG)
         self.loop_watchdog = Watchdog(config.loop_timeout_ms, clock, name="loop-period watchdog")
         self._commanded = False
         self._last_depth_index: int | None = None

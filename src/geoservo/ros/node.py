@@ -36,6 +36,8 @@ from std_srvs.srv import Trigger
 
 from geoservo._types import FloatArray
 from geoservo.camera_model import CameraIntrinsics
+from geoservo.hardware.errors import WatchdogTripped
+from geoservo.hardware.safety import DEPTH_WATCHDOG
 from geoservo.ros.convert import (
     TWIST_FRAMES,
     BadMessage,
@@ -204,6 +206,8 @@ class ServoNode(Node):
                          intrinsics=frame.intrinsics, T_flange_cam=parts.T_flange_cam.matrix)  # fmt: skip
         with self._lock:
             self.parts = parts
+        if self._recorder is not None:  # the runs to come draw the new target
+            self._recorder.teach(parts.teaching)
         self.inputs.interrupt(TargetChanged("a new target was taught"))
         p = parts.target.translation
         response.success = True
@@ -298,8 +302,14 @@ class ServoNode(Node):
                 self.state, self.reason = ("waiting", str(exc))
                 self.get_logger().warning(f"zero twist: {exc}")
             except Exception as exc:  # safety refusals, watchdogs: the arm was stopped
-                self.state, self.reason = ("stopped", f"{type(exc).__name__}: {exc}")
-                self.get_logger().error(f"zero twist: {type(exc).__name__}: {exc}")
+                if isinstance(exc, WatchdogTripped) and exc.watchdog == DEPTH_WATCHDOG:
+                    # the depth topic went quiet: the same as stale input (the node's own check
+                    # and the pipeline's depth watchdog share one timeout; either may see it first)
+                    self.state, self.reason = ("waiting", f"no depth frame: {exc}")
+                    self.get_logger().warning(f"zero twist: no depth frame: {exc}")
+                else:
+                    self.state, self.reason = ("stopped", f"{type(exc).__name__}: {exc}")
+                    self.get_logger().error(f"zero twist: {type(exc).__name__}: {exc}")
             self.inputs.mark_stopped()
             self.publish_twist(np.zeros(6), np.eye(4))
             self._publish_status()

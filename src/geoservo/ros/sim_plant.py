@@ -9,6 +9,7 @@ Used by the node's tests and ``examples/ros_latency.py``.
 
 from __future__ import annotations
 
+import array
 import logging
 import math
 import threading
@@ -167,7 +168,7 @@ class SimPlant:
                     mm = np.clip(np.rint(sim.render_depth() * 1e3), 0, 65535).astype("<u2")
                     stamp = self.node.get_clock().now().to_msg()
                     img = Image(height=intr.height, width=intr.width, encoding="16UC1", is_bigendian=0,
-                                step=2 * intr.width, data=mm.tobytes())  # fmt: skip
+                                step=2 * intr.width, data=array.array("B", mm.tobytes()))  # fmt: skip
                     img.header.stamp = stamp
                     info = CameraInfo(height=intr.height, width=intr.width)
                     info.k = [float(v) for v in intr.matrix().reshape(-1)]
