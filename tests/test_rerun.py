@@ -217,3 +217,43 @@ def test_run_and_servo_record_with_the_rerun_flag(tmp_path: Path) -> None:
         table = RrdReader(rrd).stream().collect().reader(index="frame").to_arrow_table()
         values = _column(table, f"{name}/series/position_error", "Scalars:scalars")
         assert len(values) == frames >= 9, name
+
+
+@pytest.mark.slow
+def test_recording_is_off_the_control_path_and_the_bench_pairs_its_frames(tmp_path: Path) -> None:
+    """A recorded run is the unrecorded run (every array but the wall-clock timings is
+    bit-identical), and ``geoservo bench --rerun``'s row pairs the same frames."""
+    from geoservo.recording.overhead import overhead_rows, recording_overhead
+    from geoservo.recording.sim_run import run_recorded
+    from geoservo.scenario import load_scenario
+
+    timing = ("loop_ms", "read_ms", "compute_ms", "ot_ms")
+    scenario = load_scenario("disturbance").with_initial(["pose2"])
+    short = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, max_time=0.4))
+    plain, _ = run_recorded(short, None)
+    recorded, recorder = run_recorded(short, tmp_path / "r.rrd")
+    assert recorder is not None and recorder.dropped == 0
+    a, b = plain.runs[0].rows, recorded.runs[0].rows
+    assert a.keys() == b.keys()
+    for key in a:
+        if key not in timing:
+            np.testing.assert_array_equal(np.asarray(a[key]), np.asarray(b[key]), err_msg=key)
+    samples = recording_overhead(scenario, "pose2", 0.4, 1)
+    frames = len(a["compute_ms"]) - 1  # the first frame of each run is left out
+    assert len(samples["with"]["compute_ms"]) == len(samples["without"]["compute_ms"]) == frames
+    assert samples["dropped"] == 0 and samples["megabytes"] > 0
+    (row,) = overhead_rows(scenario, "pose2", 0.4, 1)
+    assert row["frames"] == frames and row["dropped"] == 0
+    assert row["ratio"] == pytest.approx(row["peer_median_ms"] / row["median_ms"])
+    assert 0 < row["median_ms"] <= row["p95_ms"] and 0 < row["peer_median_ms"] <= row["peer_p95_ms"]
+
+
+def test_bench_rerun_refuses_a_pose_the_scenario_lacks(capsys: pytest.CaptureFixture[str]) -> None:
+    from geoservo.cli import main
+
+    assert main(["bench", "--rerun", "--pose", "pose9"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no pose named ['pose9']" in err
+    with pytest.raises(SystemExit) as exc:  # one benchmark family per call
+        main(["bench", "--rerun", "--ros"])
+    assert exc.value.code == 2

@@ -273,6 +273,9 @@ def _twin_row(scenario: Any, model: Any, law: Any, repeats: int) -> dict[str, An
     return row(name, ours, "the paper's loop (300 ms, quoted)", 300.0)
 
 
+_MAIN_MS = ("median_ms", "peer_median_ms")
+
+
 def format_bench(rows: list[dict[str, Any]]) -> str:
     lines = [f"{'benchmark':<62} {'median ms':>10} {'peer ms':>10} {'peer/ours':>9}  peer"]
     for r in rows:
@@ -283,4 +286,7 @@ def format_bench(rows: list[dict[str, Any]]) -> str:
             f"{r['name']:<62} {r['median_ms']:>10.3f} {r.get('peer_median_ms', float('nan')):>10.3f} "
             f"{r.get('ratio', float('nan')):>9.2f}  {r.get('peer', '')}"
         )
+        more = [f"{k} {v:.3f}" for k, v in r.items() if k.endswith("_ms") and k not in _MAIN_MS]
+        if more:
+            lines.append(f"{'':<4}{', '.join(more)}")
     return "\n".join(lines)

@@ -9,6 +9,7 @@ in :mod:`geoservo.cli_live`; ``transport`` (the OT between two depth files) in
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import os
 import sys
@@ -84,6 +85,26 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from geoservo.sweep.bench import sweep_benchmarks
 
         results = sweep_benchmarks(load_sweep(args.sweep), workers=(1, args.workers))
+    elif args.rerun:
+        from geoservo.recording.overhead import overhead_rows
+        from geoservo.recording.rerun_recorder import VIEWER_EXTRA
+        from geoservo.scenario import load_scenario
+
+        if importlib.util.find_spec("rerun") is None:
+            print(f"geoservo: error: bench --rerun needs rerun-sdk: {VIEWER_EXTRA}", file=sys.stderr)
+            return 2
+        scenario = load_scenario(args.scenario or "disturbance")
+        results = overhead_rows(scenario, args.pose, args.seconds or 3.0, args.repeats_runs)
+    elif args.ros:
+        from geoservo.ros.cli import ROS_EXTRA
+
+        if importlib.util.find_spec("rclpy") is None:
+            print(f"geoservo: error: bench --ros needs ROS 2's rclpy: {ROS_EXTRA}", file=sys.stderr)
+            return 2
+        from geoservo.ros.latency import latency_rows
+
+        params = {} if args.watchdog_periods is None else {"safety.watchdog_periods": args.watchdog_periods}
+        results = latency_rows(tuple(args.ros_modes), args.seconds or 10.0, **params)
     else:
         results = run_benchmarks(repeats=args.repeats, quick=args.quick)
     print(format_bench(results))
@@ -123,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=200)
     b.add_argument("--quick", action="store_true", help="fewer repeats")
     b.add_argument("--json", type=Path, default=None, help="also write the results as JSON")
-    b.add_argument(
+    what = b.add_mutually_exclusive_group()
+    what.add_argument(
         "--sweep",
         type=Path,
         default=None,
@@ -131,6 +153,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="instead: the sweep's throughput (1 and N workers)",
     )
     b.add_argument("--workers", type=int, default=2, help="with --sweep: the N of the comparison (default 2)")
+    what.add_argument(
+        "--rerun",
+        action="store_true",
+        help="instead: compute per camera frame with and without a Rerun recording (extra [viewer])",
+    )
+    what.add_argument(
+        "--ros", action="store_true", help="instead: the ROS node's publish-to-twist latency (extra [ros])"
+    )
+    b.add_argument(
+        "--seconds", type=float, default=None, help="--rerun: simulated s per run (3); --ros: s per mode (10)"
+    )
+    b.add_argument("--scenario", default=None, help="--rerun: the scenario (default disturbance)")
+    b.add_argument("--pose", default="pose2", help="--rerun: the initial pose (default pose2)")
+    b.add_argument("--runs", dest="repeats_runs", type=int, default=2, help="--rerun: runs each way (2)")
+    b.add_argument(
+        "--modes", dest="ros_modes", nargs="+", default=["pose", "hybrid"], choices=MODES,
+        help="--ros: the node's modes (default pose hybrid)",
+    )  # fmt: skip
+    b.add_argument(
+        "--watchdog-periods", type=float, default=None,
+        help="--ros: the loop watchdog in command periods (default: the scenario's, 5)",
+    )  # fmt: skip
     b.set_defaults(func=_cmd_bench)
     from geoservo.cli_live import register as register_live
     from geoservo.cli_sweep import register as register_sweep

@@ -44,7 +44,7 @@ def test_node_servos_the_simulated_arm_to_the_target(system: tuple[Any, SimPlant
     plant.depth_on.clear()
     assert wait_for(lambda: node.state == "waiting", 5.0), (node.state, node.reason)
     assert "no depth frame" in node.reason
-    assert wait_for(lambda: any("no depth frame" in m for m in plant.diagnostics), 2.0)  # type: ignore[attr-defined]
+    assert wait_for(lambda: any("no depth frame" in m for m in plant.diagnostics), 2.0)
     t_quiet = time.monotonic()
     time.sleep(0.3)
     late = plant.twists_since(t_quiet)

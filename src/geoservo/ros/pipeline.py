@@ -230,6 +230,8 @@ class LatestInputs:
         self._pending: str | None = None  # a refusal the running loop has not yet stopped on
         self._interrupt: BaseException | None = None
         self._stopped_at = -math.inf  # a new run needs messages received after the last stop
+        #: called with each depth frame the loop reads (instrumentation: ``geoservo bench --ros``)
+        self.on_depth_read: Callable[[DepthFrame], None] | None = None
 
     def put_depth(self, depth_m: FloatArray, intrinsics: CameraIntrinsics, stamp: float) -> None:
         with self._lock:
@@ -328,7 +330,10 @@ class LatestInputs:
             age = self._clock() - self._depth_rx
             if self._depth is None or age > self.timeout_s:
                 raise StaleInputError(self._stale("depth frame", age))
-            return self._depth
+            frame = self._depth
+        if self.on_depth_read is not None:
+            self.on_depth_read(frame)
+        return frame
 
     def joints(self) -> JointState:
         with self._lock:

@@ -4,7 +4,8 @@
 (``16UC1`` millimetres) and CameraInfo on the topics ``geoservo ros`` subscribes by
 default, and integrates the twists it receives on the simulator's velocity drive, in
 step with the wall clock. Its thread owns the simulator (and so the EGL context).
-Used by the node's tests and ``examples/ros_latency.py``.
+:func:`simulated_system` starts the node and the plant together, on localhost in a context
+of their own: the node's tests and ``geoservo bench --ros`` use it.
 """
 
 from __future__ import annotations
@@ -12,25 +13,36 @@ from __future__ import annotations
 import array
 import logging
 import math
+import os
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from geometry_msgs.msg import TwistStamped
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from geoservo._types import FloatArray
+from geoservo.control.modes import Mode
 from geoservo.files import write_target
 from geoservo.pipeline import place_feature
 from geoservo.robot.model import ArmModel, forward_kinematics
-from geoservo.scenario import Scenario
+from geoservo.scenario import Scenario, load_scenario
 from geoservo.sim.simulator import Simulator
+
+if TYPE_CHECKING:
+    from geoservo.ros.node import ServoNode
 
 log = logging.getLogger(__name__)
 
 JOINTS = [f"joint{i}" for i in range(1, 7)]
+#: start offset from the taught joint angles (rad) of :func:`simulated_system`: about 3 cm
+#: and 4 degrees at the flange
+START_OFFSET = np.array([0.04, -0.03, 0.03, 0.04, -0.03, 0.04])
 
 
 class SimPlant:
@@ -87,6 +99,8 @@ class SimPlant:
         self.taught_pose: FloatArray | None = None
         self.target_file: Path | None = None
         self.error: BaseException | None = None
+        #: the ``/diagnostics`` status messages heard (filled by :func:`simulated_system`)
+        self.diagnostics: list[str] = []
         self._thread: threading.Thread | None = None
 
     def _on_twist(self, msg: Any) -> None:
@@ -190,3 +204,70 @@ class SimPlant:
         """The twists received at or after ``t`` (time.monotonic)."""
         with self.lock:
             return [(s, x) for s, x in self.twists if s >= t]
+
+
+@contextmanager
+def simulated_system(
+    folder: Path,
+    mode: Mode = "pose",
+    *,
+    domain_id: int,
+    scenario: str = "paper",
+    start_offset: FloatArray = START_OFFSET,
+    **params: Any,
+) -> Iterator[tuple[ServoNode, SimPlant, Any]]:
+    """The servo node and the simulated plant, spun on localhost in a ROS context of their own.
+
+    The plant teaches the target at the scenario's ``target_q`` (written to
+    ``folder/target.npz``) and starts ``start_offset`` (6,) rad away; the node servos to it
+    in ``mode`` (velocity drive). ``params`` are more node parameters (``section.key`` for
+    scenario settings). One ``SingleThreadedExecutor`` thread spins both nodes: rclpy 9.1's
+    ``MultiThreadedExecutor`` spins hot holding the GIL and stalls the servo loop (see
+    docs/ros.md). The plant node collects the ``/diagnostics`` messages in
+    ``plant.diagnostics`` (list of str). ``domain_id`` keeps two systems of one process apart.
+
+    Yields:
+        (node, plant, plant_node): the servo node (its loop started), the plant, and the
+        plant's rclpy node (for test publishers and service clients).
+    """
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from geoservo.ros.node import ServoNode, parameters
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    sc = load_scenario(scenario)
+    sc = replace(sc, controller=replace(sc.controller, mode=mode, drive="velocity"))
+    target_q = np.asarray(sc.target_q)
+    plant_node = Node("geoservo_sim_plant", context=context)
+    plant = SimPlant(plant_node, sc, target_q + np.asarray(start_offset), target_q, folder)
+    plant_node.create_subscription(
+        DiagnosticArray, "/diagnostics", lambda m: plant.diagnostics.extend(st.message for st in m.status), 10
+    )
+    node = None
+    executor = SingleThreadedExecutor(context=context)
+    spin = threading.Thread(target=executor.spin, name="executor", daemon=True)
+    try:
+        target = plant.start()
+        values = {"target": str(target), "scenario": scenario, "controller.mode": mode, **params}
+        node = ServoNode(context=context, parameter_overrides=parameters(values))
+        executor.add_node(node)
+        executor.add_node(plant_node)
+        spin.start()
+        node.start()
+        yield node, plant, plant_node
+    finally:
+        if node is not None:
+            node.close()
+        plant.close()
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        plant_node.destroy_node()
+        rclpy.shutdown(context=context)
+        if spin.is_alive():
+            spin.join(5)
