@@ -14,7 +14,10 @@ pytestmark = pytest.mark.slow
 
 
 def test_latency_is_measured_per_frame_the_loop_read() -> None:
-    r = measure_latency("pose", 3.0, next(DOMAINS))
+    # the loop watchdog at 20 periods: the simulator shares this process and stalled the loop
+    # past the default 50 ms at times (55-82 ms, in 2 of 9 tries of 3 s); the node tests
+    # run the default, this one measures latency and wants one uninterrupted run
+    r = measure_latency("pose", 3.0, next(DOMAINS), **{"safety.watchdog_periods": 20.0})
     lat, echo = r["latency_ms"], r["echo_ms"]
     # depth at 15 Hz for 3 s: most frames read by the loop and answered by a twist
     assert 30 <= r["frames"] <= 46 and lat.size == r["frames"]

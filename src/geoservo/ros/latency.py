@@ -7,9 +7,9 @@ the first twist the plant received after the loop read it: DDS transport, the wa
 loop's camera tick, the image estimate and law, the command decimation to
 ``safety.command_rate_hz``, DDS back.
 
-The peer, measured in the same run: an echo node that answers every depth frame at once
-with a zero twist stamped like the frame (DDS and rclpy both ways, no servo), the floor of
-any rclpy node on this machine.
+The peer, measured in the same run: an echo (on the plant's node, spun by the same
+executor) that answers every depth frame at once with a zero twist stamped like the frame
+(DDS and rclpy both ways, no servo), the floor of any rclpy node on this machine.
 """
 
 from __future__ import annotations
@@ -42,49 +42,37 @@ def measure_latency(mode: Mode, seconds: float, domain_id: int, **params: Any) -
         ``{"mode", "frames", "latency_ms" (array), "echo_ms" (array), "runs"}``.
     """
     from geometry_msgs.msg import TwistStamped
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from sensor_msgs.msg import Image
 
-    with tempfile.TemporaryDirectory() as tmp, simulated_system(
-        Path(tmp), mode, domain_id=domain_id, **params
-    ) as (
-        node, plant, plant_node,
-    ):  # fmt: skip
-        reads: dict[int, tuple[float, float]] = {}  # frame index -> (loop read time, stamp)
+    echoed: list[tuple[float, float]] = []  # (receive time, stamp of the frame answered)
+    lock = threading.Lock()
 
-        def depth_read(frame: DepthFrame) -> None:
-            reads.setdefault(frame.index, (time.monotonic(), round(frame.t, 6)))
-
-        node.inputs.on_depth_read = depth_read
-        echo = Node("geoservo_bench_echo", context=plant_node.context)
-        echo_pub = echo.create_publisher(TwistStamped, ECHO_TOPIC, 10)
+    def add_echo(plant_node: Any) -> None:
+        """The echo on the plant's node, before the loop starts (spun by the same executor)."""
+        echo_pub = plant_node.create_publisher(TwistStamped, ECHO_TOPIC, 10)
 
         def answer(msg: Any) -> None:
             out = TwistStamped()
             out.header.stamp = msg.header.stamp
             echo_pub.publish(out)
 
-        echo.create_subscription(Image, "/camera/camera/depth/image_rect_raw", answer, 5)
-        echoed: list[tuple[float, float]] = []  # (receive time, stamp of the frame answered)
-        lock = threading.Lock()
-
         def heard(msg: Any) -> None:
             with lock:
                 echoed.append((time.monotonic(), _stamp_s(msg.header.stamp)))
 
+        plant_node.create_subscription(Image, "/camera/camera/depth/image_rect_raw", answer, 5)
         plant_node.create_subscription(TwistStamped, ECHO_TOPIC, heard, 10)
-        # the echo node on a thread of its own: the system's executor already spins
-        echo_exec = SingleThreadedExecutor(context=plant_node.context)
-        echo_exec.add_node(echo)
-        spin = threading.Thread(target=echo_exec.spin, name="echo", daemon=True)
-        spin.start()
-        try:
-            time.sleep(seconds)
-        finally:
-            echo_exec.shutdown()
-            echo.destroy_node()
-            spin.join(5)
+
+    reads: dict[int, tuple[float, float]] = {}  # frame index -> (loop read time, stamp)
+
+    def depth_read(frame: DepthFrame) -> None:
+        reads.setdefault(frame.index, (time.monotonic(), round(frame.t, 6)))
+
+    with tempfile.TemporaryDirectory() as tmp, simulated_system(
+        Path(tmp), mode, domain_id=domain_id, setup=add_echo, **params
+    ) as (node, plant, _):
+        node.inputs.on_depth_read = depth_read
+        time.sleep(seconds)
         runs = node.runs
         published = {round(stamp, 6): t for t, stamp in plant.depth_published}
         twist_t = np.array([t for t, _ in plant.twists])

@@ -16,7 +16,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -214,6 +214,7 @@ def simulated_system(
     domain_id: int,
     scenario: str = "paper",
     start_offset: FloatArray = START_OFFSET,
+    setup: Callable[[Any], None] | None = None,
     **params: Any,
 ) -> Iterator[tuple[ServoNode, SimPlant, Any]]:
     """The servo node and the simulated plant, spun on localhost in a ROS context of their own.
@@ -225,6 +226,9 @@ def simulated_system(
     ``MultiThreadedExecutor`` spins hot holding the GIL and stalls the servo loop (see
     docs/ros.md). The plant node collects the ``/diagnostics`` messages in
     ``plant.diagnostics`` (list of str). ``domain_id`` keeps two systems of one process apart.
+    ``setup`` is called with the plant's node before the servo loop starts: more publishers
+    and subscriptions there are spun by the same executor, and creating them does not hold
+    the GIL while the loop runs.
 
     Yields:
         (node, plant, plant_node): the servo node (its loop started), the plant, and the
@@ -255,6 +259,8 @@ def simulated_system(
         target = plant.start()
         values = {"target": str(target), "scenario": scenario, "controller.mode": mode, **params}
         node = ServoNode(context=context, parameter_overrides=parameters(values))
+        if setup is not None:
+            setup(plant_node)
         executor.add_node(node)
         executor.add_node(plant_node)
         spin.start()
