@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from geoservo.camera_model import CameraIntrinsics
+from geoservo.camera_model import CameraIntrinsics, depth_to_metres, depth_to_z16, warp_depth
 from geoservo.lie import SE3, SO3
 from geoservo.ros.convert import (
     BadMessage,
@@ -17,6 +18,9 @@ from geoservo.ros.convert import (
     quaternion_xyzw,
     twist_in_frame,
 )
+from geoservo.transport.contraction import MOTIONS, removed
+from geoservo.transport.image_error import ImageTermSettings, estimate_image_error, prepare_target
+from geoservo.transport.measure import MeasureKind, MeasureSettings
 
 INTR = CameraIntrinsics(width=8, height=6, fx=10.0, fy=10.0, cx=3.5, cy=2.5)
 
@@ -119,3 +123,32 @@ def test_quaternion_round_trips_through_scipy() -> None:
         ref = R.as_quat()
         ref = ref if ref[3] >= 0 else -ref
         np.testing.assert_allclose(q, ref, atol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["grid", "cloud"])
+def test_the_real_frame_moved_reads_through_both_encodings_as_through_the_file(
+    reference_dir: Path, kind: MeasureKind
+) -> None:
+    """The real RealSense target frame, moved by known camera motions, published as ``16UC1``
+    (0 = no reading) and as ``32FC1`` (NaN = no reading, REP 118): the node reads the depth the
+    file path reads, and one OT solve on it removes the motion as on the file's frame."""
+    intr = CameraIntrinsics()
+    raw = np.load(reference_dir / "target_square_hole.npz")["depth_image"]
+    settings = ImageTermSettings(measure=MeasureSettings(kind=kind))
+    target = prepare_target(raw, intr, settings)
+    metres = depth_to_metres(raw)
+    for name in ("x+2 ry+1", "z-2 rz-3", "y-2 rx+3"):
+        z16 = depth_to_z16(warp_depth(metres, intr, MOTIONS[name].matrix))
+        via_mm = depth_from_image(image(z16, "16UC1", step_pad=6), intr)
+        np.testing.assert_array_equal(via_mm, depth_to_metres(z16))  # the file's decoder, bit for bit
+        f32 = np.where(z16 > 0, z16.astype(np.float32) / np.float32(1000.0), np.float32(np.nan))
+        via_m = depth_from_image(image(f32, "32FC1"), intr, nan_is_no_reading=True)
+        assert np.array_equal(via_m > 0, z16 > 0)  # the same pixels read, NaN as no reading
+        np.testing.assert_allclose(via_m, via_mm, atol=1e-7)
+        # the same estimate as from the file's z16 (float metres in: the last digits differ)
+        from_file = estimate_image_error(z16, intr, target, settings).F
+        np.testing.assert_allclose(
+            estimate_image_error(via_mm, intr, target, settings).F.matrix, from_file.matrix, atol=1e-6
+        )
+        t, r = removed(MOTIONS[name], estimate_image_error(via_m, intr, target, settings).F)
+        assert t >= 70.0 and r >= 50.0, (name, kind, t, r)

@@ -18,7 +18,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -244,8 +243,7 @@ def simulated_system(
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
-    sc = load_scenario(scenario)
-    sc = replace(sc, controller=replace(sc.controller, mode=mode, drive="velocity"))
+    sc = load_scenario(scenario)  # the plant's world; the node gets the mode as a parameter
     target_q = np.asarray(sc.target_q)
     plant_node = Node("geoservo_sim_plant", context=context)
     plant = SimPlant(plant_node, sc, target_q + np.asarray(start_offset), target_q, folder)
