@@ -180,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     from geoservo.cli_sweep import register as register_sweep
     from geoservo.cli_transport import register as register_transport
     from geoservo.cli_view import register as register_view
+    from geoservo.emulator.cli import register as register_emulator
     from geoservo.ros.cli import register as register_ros
 
     register_live(sub)  # teach, servo: the hardware edge (and the simulator through the same loop)
@@ -187,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_sweep(sub)  # sweep: Monte Carlo studies, local processes or a Dask cluster
     register_view(sub)  # view: Rerun recordings in the Rerun viewer
     register_ros(sub)  # ros: the servo as a ROS 2 node
+    register_emulator(sub)  # xarm-emulator: an emulated xArm controller on the SDK's protocol
     return p
 
 

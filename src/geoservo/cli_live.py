@@ -143,6 +143,18 @@ def _safety_flags(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def add_port_offset(p: argparse.ArgumentParser) -> None:
+    """``--port-offset K``: the xArm's ports shifted by ``K`` (the emulator's; 0 for a real arm)."""
+    p.add_argument(
+        "--port-offset",
+        type=int,
+        default=0,
+        metavar="K",
+        help="--arm xarm: the controller's ports are 502+K and 30000+K..30003+K "
+        "(geoservo xarm-emulator --port-offset K); 0 (default) for a real arm",
+    )
+
+
 def _hooks(kwargs: dict[str, Any]) -> Any:
     from geoservo.pipeline import Hooks
 
@@ -159,6 +171,7 @@ def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
         arm=args.arm,
         camera=args.camera,
         ip=args.ip,
+        port_offset=args.port_offset,
         q=None if args.q is None else tuple(args.q),
         scenario=args.scenario,
         hand_eye=None if args.hand_eye is None else tuple(args.hand_eye),
@@ -196,6 +209,7 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         drive=args.drive,
         start=None if args.start is None else tuple(args.start),
         ip=args.ip,
+        port_offset=args.port_offset,
         record=args.record,
         out=Path(args.out),
         max_time=args.max_time,
@@ -262,6 +276,7 @@ def register(subparsers: Any) -> None:
     )
     t.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
     t.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    add_port_offset(t)
     t.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
     t.add_argument("--out", type=Path, required=True, help="target file to write (npz)")
     t.add_argument(
@@ -338,6 +353,7 @@ def register(subparsers: Any) -> None:
         help="--arm sim: initial joint angles, rad",
     )
     s.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    add_port_offset(s)
     s.add_argument(
         "--record",
         type=Path,

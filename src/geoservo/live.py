@@ -138,6 +138,7 @@ class TeachOptions:
         arm: ``"sim"`` or ``"xarm"``.
         camera: the depth camera.
         ip: xArm control box address (``arm="xarm"``).
+        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real arm).
         q: joint angles to teach at in the simulator, rad (default: the scenario's target).
         scenario: scenario TOML of the simulated world and the controller model
             (default: the paper's).
@@ -154,6 +155,7 @@ class TeachOptions:
     arm: ArmKind = "sim"
     camera: CameraConfig = field(default_factory=SimCameraConfig)
     ip: str | None = None
+    port_offset: int = 0
     q: tuple[float, ...] | None = None
     scenario: Path | None = None
     hand_eye: tuple[float, ...] | None = None
@@ -215,7 +217,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
             if opts.q is not None:
                 raise LiveInputError("--q applies to --arm sim only (the real arm is where it is)")
             safety = resolve_safety(scenario, None, opts.safety, real=True)
-            config = xarm_config(opts.ip, dry_run=True)
+            config = xarm_config(opts.ip, dry_run=True, port_offset=opts.port_offset)
             ctx = DeviceContext(api_factory=hooks.api_factory, sleep=hooks.xarm_sleep, safety=safety)
             arm = make_arm(config, ctx)
         camera = make_camera(camera_config, DeviceContext(sim=sim, rs_module=hooks.rs_module))
@@ -261,6 +263,7 @@ class ServoOptions:
             velocity only).
         start: initial joint angles of the simulated arm, rad (see the module docstring).
         ip: xArm control box address.
+        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real arm).
         record: folder to save the depth frames seen in (replayable).
         out: output folder (``summary.json``, ``trajectories.npz``, ``figures/``).
         max_time: stop after this many seconds (default: the scenario's).
@@ -281,6 +284,7 @@ class ServoOptions:
     drive: str | None = None
     start: tuple[float, ...] | None = None
     ip: str | None = None
+    port_offset: int = 0
     record: Path | None = None
     out: Path = Path("runs/servo")
     max_time: float | None = None
@@ -405,7 +409,9 @@ def servo_live(
         if opts.start is not None:
             raise LiveInputError("--start applies to --arm sim only (the real arm starts where it is)")
         devices = RealDevices(
-            xarm_config(opts.ip, clear_errors=opts.clear_errors, dry_run=opts.dry_run),
+            xarm_config(
+                opts.ip, clear_errors=opts.clear_errors, dry_run=opts.dry_run, port_offset=opts.port_offset
+            ),
             opts.camera,
             model,
             hooks,
