@@ -198,6 +198,9 @@ class EmulatedController:
         self.lock = threading.RLock()
         s = self.settings
         self.q = np.asarray(s.q, dtype=np.float64).copy()
+        #: the joint limits the controller enforces (C23), rad: the model's.
+        self.lower_limits = np.asarray(self.model.lower_limits, dtype=np.float64).copy()
+        self.upper_limits = np.asarray(self.model.upper_limits, dtype=np.float64).copy()
         self.qd = np.zeros(6)
         self.mode = 0
         self.pending_mode = 0
@@ -354,8 +357,7 @@ class EmulatedController:
             self.state = 1
             if self.first_motion_t is None:
                 self.first_motion_t = t
-            lo, hi = self.model.lower_limits, self.model.upper_limits
-            if np.any(self.q < lo) or np.any(self.q > hi):
+            if np.any(self.q < self.lower_limits) or np.any(self.q > self.upper_limits):
                 self.raise_error(ERROR_JOINT_LIMIT, "a joint passed its limit")
                 return
             if self.reduced_on and self.fence_on and not self._inside_fence():
