@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.5)  # the mode shows in the next 5 Hz report
         check("mode", api.mode, api.mode == 5)
         _, q0 = api.get_servo_angle(is_radian=True)
-        code = api.vc_set_cartesian_velocity([20.0, 0, 0, 0, 0, 0], is_radian=True, is_tool_coord=True, duration=0.3)
+        speeds = [20.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # mm/s, rad/s: 2 cm/s along the tool's x
+        code = api.vc_set_cartesian_velocity(speeds, is_radian=True, is_tool_coord=True, duration=0.3)
         time.sleep(0.15)
         _, states = api.get_joint_states(is_radian=True)
         speed = math.sqrt(sum(v * v for v in states[1][:6]))
@@ -93,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.collide:
             api.set_mode(5)
             api.set_state(0)
-            api.vc_set_cartesian_velocity([5.0, 0, 0, 0, 0, 0], is_radian=True, is_tool_coord=True, duration=0.2)
+            slow = [5.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+            api.vc_set_cartesian_velocity(slow, is_radian=True, is_tool_coord=True, duration=0.2)
             deadline = time.monotonic() + 3.0
             err = 0
             while time.monotonic() < deadline and err == 0:

@@ -94,7 +94,7 @@ def test_connect_version_position_and_report_fed_values(emulator: XArmEmulator) 
         code, pose = api.get_position(is_radian=True)
         assert code == 0
         assert pose == pytest.approx(emulator.controller.tcp_pose_sdk(), abs=1e-3)
-        code, (q, qd, _effort) = api.get_joint_states(is_radian=True)
+        code, (q, _qd, _effort) = api.get_joint_states(is_radian=True)
         assert code == 0 and q[:6] == pytest.approx(list(PAPER_POSE_1), abs=1e-5)
         assert wait_for(lambda: api.tcp_offset[2] == pytest.approx(80.0), 1.0)  # the first 5 Hz report
         assert api.tcp_offset[5] == pytest.approx(0.3, abs=1e-6)
@@ -115,16 +115,19 @@ def test_the_sdk_script_alone(tmp_path: Path) -> None:
         line = emu.stdout.readline()
         assert f"control {502 + k}" in line and f"rich {30002 + k}" in line, line
         out = subprocess.run(
-            [sys.executable, str(EXAMPLES / "xarm_sdk_on_the_emulator.py"), "--port-offset", str(k), "--collide"],
+            [sys.executable, str(EXAMPLES / "xarm_sdk_on_the_emulator.py"),
+             "--port-offset", str(k), "--collide"],
             capture_output=True, text=True, timeout=60,
         )  # fmt: skip
     finally:
         emu.terminate()
         emu.wait(timeout=10)
     assert out.returncode == 0, out.stdout + out.stderr
-    values = dict(ln.split(": ", 1) for ln in out.stdout.splitlines() if ": " in ln and not ln.startswith("["))
+    lines = [ln for ln in out.stdout.splitlines() if ": " in ln and not ln.startswith("[")]
+    values = dict(ln.split(": ", 1) for ln in lines)
     assert values["version"] == "(2, 3, 0)" and values["mode"] == "5"
-    assert float(values["moving_rad_per_s"]) > 1e-3 and float(values["stopped_by_duration"]) == 0.0
+    assert float(values["moving_rad_per_s"]) > 1e-3
+    assert float(values["stopped_by_duration"]) == 0.0
     assert float(values["tcp_offset_wait_s"]) >= 0.5  # the SDK's wait_all_task_finish sleeps 0.5 s
     assert values["collision_error_code"] == "31" and values["state_after_collision"] == "4"
 
