@@ -128,6 +128,16 @@ class Write:
     error_code: int  # the controller's error when it arrived
 
     @property
+    def speeds(self) -> tuple[float, ...]:
+        """A velocity command's six speeds (mm/s, rad/s)."""
+        return tuple(self.values[:6])
+
+    @property
+    def duration(self) -> float:
+        """A velocity command's ``duration``, s (-1: none sent)."""
+        return float(self.values[7]) if len(self.values) > 7 else -1.0
+
+    @property
     def is_setting(self) -> bool:
         """A settings write (not a motion or stop command)."""
         return self.register not in MOTION_REGISTERS
@@ -147,6 +157,8 @@ class ControllerSettings:
         linear_accel: the ramp's linear acceleration, mm/s^2.
         angular_accel: the ramp's angular acceleration, rad/s^2.
         waits: reply delays by register, s (others :data:`DEFAULT_WAIT_S`).
+        position_offset_mm: a calibration offset added to the reported TCP position, mm (a
+            controller whose kinematics disagree with geoservo's model).
     """
 
     q: Sequence[float] = PAPER_POSE_1
@@ -159,6 +171,7 @@ class ControllerSettings:
     linear_accel: float = 2000.0
     angular_accel: float = 20.0
     waits: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_WAITS))
+    position_offset_mm: Sequence[float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -257,7 +270,8 @@ class EmulatedController:
         pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
         roll = math.atan2(R[2, 1], R[2, 2])
         yaw = math.atan2(R[1, 0], R[0, 0])
-        return [*(float(c) * 1000.0 for c in T[:3, 3]), roll, pitch, yaw]
+        off = self.settings.position_offset_mm
+        return [*(float(c) * 1000.0 + float(o) for c, o in zip(T[:3, 3], off, strict=True)), roll, pitch, yaw]
 
     @property
     def moving(self) -> bool:
@@ -609,7 +623,11 @@ class EmulatedController:
 def _decode_values(req: Request) -> tuple[Any, ...]:
     """The written values, decoded for the write log (registers of :data:`WRITE_REGISTERS`)."""
     p = req.payload
-    if req.register in (Reg.SET_TCP_OFFSET, Reg.VC_SET_CARTV):
+    if req.register == Reg.VC_SET_CARTV:  # six speeds, the frame (1 tool), the duration (-1: none)
+        speeds = tuple(round(v, 6) for v in read_f32(p, 6)) if len(p) >= 24 else ()
+        duration = round(read_f32(p, 1, 25)[0], 6) if len(p) >= 29 else -1.0
+        return (*speeds, _u8(p, 24), duration)
+    if req.register == Reg.SET_TCP_OFFSET:
         return tuple(round(v, 6) for v in read_f32(p, 6)) if len(p) >= 24 else ()
     if req.register == Reg.SET_LOAD_PARAM:
         return tuple(round(v, 6) for v in read_f32(p, 4)) if len(p) >= 16 else ()
