@@ -50,6 +50,10 @@ def test_minimal_scenario_gets_defaults(tmp_path: Path) -> None:
         ("[scene]\nhole_size = 0.5\n", "scene.hole_size"),
         ("[plant]\ntimestep = 0.01\n", "plant.timestep"),
         ("[run]\nmax_time = -1\n", "run.max_time"),
+        ("[arm]\nport_offset = -3\n", "arm.port_offset"),
+        ("[arm]\nport_offset = 1.5\n", "arm.port_offset"),
+        ("[arm]\nip = 192\n", "arm.ip"),
+        ("[arm]\nmodel = 'ur5'\n", "arm: unknown key 'model'"),
     ],
 )
 def test_bad_keys_and_values_name_the_field(extra: str, field: str) -> None:
@@ -57,6 +61,14 @@ def test_bad_keys_and_values_name_the_field(extra: str, field: str) -> None:
 
     with pytest.raises(ScenarioError, match=field.replace(".", r"\.").replace("[", r"\[")):
         parse_scenario(tomllib.loads(MINIMAL + extra))
+
+
+def test_arm_connection_defaults_and_values() -> None:
+    import tomllib
+
+    assert parse_scenario(tomllib.loads(MINIMAL)).arm.port_offset == 0
+    arm = parse_scenario(tomllib.loads(MINIMAL + "[arm]\nip = '127.0.0.1'\nport_offset = 10000\n")).arm
+    assert (arm.ip, arm.port_offset) == ("127.0.0.1", 10000)
 
 
 def test_unknown_top_level_key() -> None:

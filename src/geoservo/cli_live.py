@@ -148,10 +148,11 @@ def add_port_offset(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--port-offset",
         type=int,
-        default=0,
+        default=None,
         metavar="K",
         help="--arm xarm: the controller's ports are 502+K and 30000+K..30003+K "
-        "(geoservo xarm-emulator --port-offset K); 0 (default) for a real arm",
+        "(geoservo xarm-emulator --port-offset K); default the scenario's [arm] port_offset, "
+        "0 for a real arm",
     )
 
 
@@ -275,7 +276,9 @@ def register(subparsers: Any) -> None:
         ),
     )
     t.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
-    t.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    t.add_argument(
+        "--ip", default=None, help="xArm control box IP address (--arm xarm; default the scenario's [arm] ip)"
+    )
     add_port_offset(t)
     t.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
     t.add_argument("--out", type=Path, required=True, help="target file to write (npz)")
@@ -352,7 +355,9 @@ def register(subparsers: Any) -> None:
         default=None,
         help="--arm sim: initial joint angles, rad",
     )
-    s.add_argument("--ip", default=None, help="xArm control box IP address (--arm xarm)")
+    s.add_argument(
+        "--ip", default=None, help="xArm control box IP address (--arm xarm; default the scenario's [arm] ip)"
+    )
     add_port_offset(s)
     s.add_argument(
         "--record",

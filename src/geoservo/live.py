@@ -110,6 +110,13 @@ def resolve_safety(
         raise LiveInputError(str(exc)) from exc
 
 
+def _connection(opts: TeachOptions | ServoOptions, scenario: Scenario) -> tuple[str | None, int]:
+    """The xArm's address and port offset: the command line's, else the scenario's ``[arm]``."""
+    ip = opts.ip if opts.ip else scenario.arm.ip
+    k = opts.port_offset if opts.port_offset is not None else scenario.arm.port_offset
+    return ip, k
+
+
 def _check_q(model: ArmModel, q: ArrayLike, name: str) -> FloatArray:
     try:
         return model.check_joint_vector(q, name)
@@ -138,7 +145,8 @@ class TeachOptions:
         arm: ``"sim"`` or ``"xarm"``.
         camera: the depth camera.
         ip: xArm control box address (``arm="xarm"``).
-        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real arm).
+        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real
+            arm; ``None``: the scenario's ``[arm] port_offset``).
         q: joint angles to teach at in the simulator, rad (default: the scenario's target).
         scenario: scenario TOML of the simulated world and the controller model
             (default: the paper's).
@@ -155,7 +163,7 @@ class TeachOptions:
     arm: ArmKind = "sim"
     camera: CameraConfig = field(default_factory=SimCameraConfig)
     ip: str | None = None
-    port_offset: int = 0
+    port_offset: int | None = None
     q: tuple[float, ...] | None = None
     scenario: Path | None = None
     hand_eye: tuple[float, ...] | None = None
@@ -217,7 +225,7 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
             if opts.q is not None:
                 raise LiveInputError("--q applies to --arm sim only (the real arm is where it is)")
             safety = resolve_safety(scenario, None, opts.safety, real=True)
-            config = xarm_config(opts.ip, dry_run=True, port_offset=opts.port_offset)
+            config = xarm_config(*_connection(opts, scenario), dry_run=True)
             ctx = DeviceContext(api_factory=hooks.api_factory, sleep=hooks.xarm_sleep, safety=safety)
             arm = make_arm(config, ctx)
         camera = make_camera(camera_config, DeviceContext(sim=sim, rs_module=hooks.rs_module))
@@ -263,7 +271,8 @@ class ServoOptions:
             velocity only).
         start: initial joint angles of the simulated arm, rad (see the module docstring).
         ip: xArm control box address.
-        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real arm).
+        port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real
+            arm; ``None``: the scenario's ``[arm] port_offset``).
         record: folder to save the depth frames seen in (replayable).
         out: output folder (``summary.json``, ``trajectories.npz``, ``figures/``).
         max_time: stop after this many seconds (default: the scenario's).
@@ -284,7 +293,7 @@ class ServoOptions:
     drive: str | None = None
     start: tuple[float, ...] | None = None
     ip: str | None = None
-    port_offset: int = 0
+    port_offset: int | None = None
     record: Path | None = None
     out: Path = Path("runs/servo")
     max_time: float | None = None
@@ -409,9 +418,7 @@ def servo_live(
         if opts.start is not None:
             raise LiveInputError("--start applies to --arm sim only (the real arm starts where it is)")
         devices = RealDevices(
-            xarm_config(
-                opts.ip, clear_errors=opts.clear_errors, dry_run=opts.dry_run, port_offset=opts.port_offset
-            ),
+            xarm_config(*_connection(opts, scenario), clear_errors=opts.clear_errors, dry_run=opts.dry_run),
             opts.camera,
             model,
             hooks,

@@ -120,6 +120,20 @@ class ControllerSettings:
 
 
 @dataclass(frozen=True)
+class ArmConnection:
+    """``[arm]``: how the real arm is reached (``--ip`` and ``--port-offset`` override them).
+
+    Attributes:
+        ip: the xArm control box address (``None``: give ``--ip``).
+        port_offset: the controller's ports shifted by this much (``geoservo xarm-emulator
+            --port-offset K``); 0 for a real arm.
+    """
+
+    ip: str | None = None
+    port_offset: int = 0
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete run description.
 
@@ -137,6 +151,7 @@ class Scenario:
         noise: ``[camera] noise_sigma_at_1m, dropout``: the simulated camera's noise.
         safety: ``[safety]``; ``None`` when the file has no such table (the real arm then
             uses the defaults, the simulated arm runs unguarded).
+        arm: ``[arm]``: how the real arm is reached.
         source: the file it was read from.
     """
 
@@ -152,6 +167,7 @@ class Scenario:
     model: ArmParameters = field(default_factory=ArmParameters)
     noise: SensorNoise = field(default_factory=SensorNoise)
     safety: SafetyConfig | None = None
+    arm: ArmConnection = field(default_factory=ArmConnection)
     source: str = "<memory>"
 
     def __post_init__(self) -> None:
@@ -182,6 +198,7 @@ _TOP = {
     "model",
     "transport",
     "safety",
+    "arm",
 }
 
 
@@ -604,8 +621,21 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         model=_model(_table(data, "model", "")),
         noise=_noise(_table(data, "camera", "")),
         safety=_safety(_table(data, "safety", "") if "safety" in data else None),
+        arm=_arm(_table(data, "arm", "")),
         source=source,
     )
+
+
+def _arm(t: Mapping[str, Any]) -> ArmConnection:
+    """``[arm]``: ``ip`` (a string), ``port_offset`` (an integer 0..30000)."""
+    _check_keys(t, {"ip", "port_offset"}, "arm")
+    ip = t.get("ip")
+    if ip is not None and (not isinstance(ip, str) or not ip):
+        raise ScenarioError("arm.ip: expected the control box address as a string, e.g. '192.168.1.185'")
+    k = t.get("port_offset", 0)
+    if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= 30000:
+        raise ScenarioError(f"arm.port_offset: expected an integer in 0..30000 (0 for a real arm), got {k!r}")
+    return ArmConnection(ip=ip, port_offset=k)
 
 
 def _safety(t: Mapping[str, Any] | None) -> SafetyConfig | None:

@@ -339,3 +339,21 @@ def test_teach_on_the_emulator_is_read_only(taught: Path, tmp_path: Path) -> Non
     assert rig.writes() == []
     with np.load(tmp_path / "t.npz") as d:
         np.testing.assert_allclose(d["q_vals"].ravel(), INITIAL_Q["pose1"], atol=1e-5)
+
+
+def test_the_scenarios_arm_table_reaches_the_emulator(taught: Path, tmp_path: Path) -> None:
+    """``[arm] ip`` and ``port_offset`` in the scenario stand for ``--ip`` and ``--port-offset``."""
+    import geoservo.live as live
+
+    rig = Rig()
+    scenario = tmp_path / "s.toml"
+    paper = (Path(live.__file__).parent / "scenarios" / "paper.toml").read_text()
+    scenario.write_text(paper + f"\n[arm]\nip = '127.0.0.1'\nport_offset = {rig.emu.port_offset}\n")
+    out = tmp_path / "out"
+    with rig.emu:
+        rc = cli(
+            "servo", "--arm", "xarm", "--scenario", scenario, "--camera", f"replay:{taught}",
+            "--target", taught, "--out", out, "--no-figures", "-q", "--max-time", "0.5", hooks=rig.hooks,
+        )  # fmt: skip
+    assert rc == 1 and assert_whole(out)["error"] is None
+    assert len(rig.velocity()) > 20

@@ -199,18 +199,21 @@ def make_arm(config: ArmConfig, ctx: DeviceContext | None = None) -> Arm:
     return _ARMS[type(config)](config, ctx or DeviceContext())
 
 
-def xarm_config(ip: str | None, *, clear_errors: bool = False, dry_run: bool = False) -> XArmConfig:
-    """The xArm config of the command line's ``--ip``, ``--clear-errors``, ``--dry-run``.
+def xarm_config(
+    ip: str | None, port_offset: int = 0, *, clear_errors: bool = False, dry_run: bool = False
+) -> XArmConfig:
+    """The xArm config of the command line's ``--ip``, ``--port-offset``, ``--clear-errors``, ``--dry-run``.
 
     Raises:
-        DeviceConfigError: no or an invalid ``ip``.
+        DeviceConfigError: no or an invalid ``ip``, an invalid ``port_offset``.
     """
     if not ip:
         raise DeviceConfigError("--arm xarm needs --ip, the control box address (e.g. 192.168.1.185)")
     try:
-        return XArmConfig(ip=ip, clear_errors=clear_errors, dry_run=dry_run)
+        return XArmConfig(ip=ip, clear_errors=clear_errors, dry_run=dry_run, port_offset=port_offset)
     except ValueError as exc:
-        raise DeviceConfigError(f"--ip: {exc}") from exc
+        option = "--port-offset" if "port_offset" in str(exc) else "--ip"
+        raise DeviceConfigError(f"{option}: {exc}") from exc
 
 
 __all__ = [

@@ -186,6 +186,9 @@ class XArmConfig:
             present (``--clear-errors``); without it, connect refuses.
         dry_run: connect and read only: no error clearing, no enable, no mode or
             state change, no TCP offset / payload / reduced-mode writes, no motion.
+        port_offset: the controller's ports shifted by this much (control ``502 + K``,
+            reports ``30000 + K`` ... ``30003 + K``); 0 for a real arm, non-zero for
+            ``geoservo xarm-emulator --port-offset K`` (:mod:`geoservo.hardware.xarm_ports`).
     """
 
     ip: str
@@ -193,18 +196,23 @@ class XArmConfig:
     use_joint_states: bool | None = None
     clear_errors: bool = False
     dry_run: bool = False
+    port_offset: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.ip, str) or not self.ip:
             raise ValueError("xarm.ip must be a non-empty string such as '192.168.1.185'")
         if not (self.settle_s >= 0):
             raise ValueError(f"xarm.settle_s must be >= 0, got {self.settle_s}")
+        if not isinstance(self.port_offset, int) or not (0 <= self.port_offset <= 30000):
+            raise ValueError(
+                f"xarm.port_offset must be an integer in 0..30000 (0 for a real arm), got {self.port_offset!r}"
+            )
 
 
-def _default_api_factory() -> Callable[..., Any]:
-    module = require_extra("xarm.wrapper", "the xArm backend", "xarm")
-    factory: Callable[..., Any] = module.XArmAPI
-    return factory
+def _default_api_factory(port_offset: int = 0) -> Callable[..., Any]:
+    from geoservo.hardware.xarm_ports import sdk_api_factory
+
+    return sdk_api_factory(port_offset)
 
 
 def twist_to_sdk_speeds(xi: ArrayLike) -> list[float]:
@@ -349,7 +357,7 @@ class XArmBackend(Device):
     ) -> None:
         self.config = config
         self.safety = safety if safety is not None else SafetyConfig()
-        self._factory = api_factory if api_factory is not None else _default_api_factory()
+        self._factory = api_factory if api_factory is not None else _default_api_factory(config.port_offset)
         self._joint_limits = joint_limits
         self._clock = clock
         self._sleep = sleep
