@@ -117,6 +117,20 @@ def _connection(opts: TeachOptions | ServoOptions, scenario: Scenario) -> tuple[
     return ip, k
 
 
+def _following_scene(scenario: Scenario, target: TargetFile, model: ArmModel) -> Any:
+    """``--camera sim`` with a real arm: the scene, the feature placed as taught (the target's ``q_vals``)."""
+    from geoservo.sim.simulator import Simulator
+
+    if target.q is None:
+        raise FileFormatError(
+            f"{target.path}: missing key 'q_vals' (--camera sim places the feature where it was taught)"
+        )
+    q_taught = _check_q(model, target.q, f"{target.path}: q_vals")
+    sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+    place_feature(sim, scenario, q_taught)
+    return sim
+
+
 def _check_q(model: ArmModel, q: ArrayLike, name: str) -> FloatArray:
     try:
         return model.check_joint_vector(q, name)
@@ -422,6 +436,9 @@ def servo_live(
             opts.camera,
             model,
             hooks,
+            follow_sim=(
+                _following_scene(scenario, target_file, model) if opts.camera == SimCameraConfig() else None
+            ),
         )
         start = Start(opts.name, None)
     else:

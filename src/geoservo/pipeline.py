@@ -348,13 +348,24 @@ class RealDevices:
         camera: the depth camera.
         model: the controller's model (its joint limits go to the controller).
         hooks: the SDK factory, the pacer and the stand-in camera module (tests).
+        follow_sim: with ``camera`` ``sim``: the scene (feature placed) that
+            :class:`~geoservo.hardware.follow.ArmFollowingCamera` renders at the joint angles
+            the arm reports (a rehearsal against ``geoservo xarm-emulator``).
     """
 
-    def __init__(self, arm: XArmConfig, camera: CameraConfig, model: ArmModel, hooks: Hooks | None = None):
+    def __init__(
+        self,
+        arm: XArmConfig,
+        camera: CameraConfig,
+        model: ArmModel,
+        hooks: Hooks | None = None,
+        follow_sim: Simulator | None = None,
+    ):
         self.arm_config = arm
         self.camera = camera
         self.model = model
         self.hooks = hooks or Hooks()
+        self.follow_sim = follow_sim
 
     @contextmanager
     def session(self, start: Start, safety: SafetyConfig | None = None) -> Iterator[Session]:
@@ -370,12 +381,24 @@ class RealDevices:
             joint_limits=(self.model.lower_limits, self.model.upper_limits),
             clock=pacer.now,
         )
-        camera = make_camera(self.camera, ctx)
-        arm = make_arm(self.arm_config, ctx)
+        arm: Arm = make_arm(self.arm_config, ctx)
+        camera: DepthCamera
+        if isinstance(self.camera, SimCameraConfig):
+            from geoservo.hardware.follow import ArmFollowingCamera, JointTap
+
+            if self.follow_sim is None:
+                raise ScenarioError("--camera sim with a real arm needs the scene to render (follow_sim)")
+            tap = JointTap(arm)
+            camera, arm = ArmFollowingCamera(self.follow_sim, tap.last_joint_state, pacer.now), tap
+        else:
+            camera = make_camera(self.camera, ctx)
         yield Session(arm, camera, pacer, pacer.now, None, real=True, startup_check=True)
 
     def close(self) -> None:
-        """Nothing held between sessions."""
+        """Close the rendering scene, if any."""
+        if self.follow_sim is not None:
+            self.follow_sim.close()
+            self.follow_sim = None
 
 
 class Devices(Protocol):

@@ -357,3 +357,35 @@ def test_the_scenarios_arm_table_reaches_the_emulator(taught: Path, tmp_path: Pa
         )  # fmt: skip
     assert rc == 1 and assert_whole(out)["error"] is None
     assert len(rig.velocity()) > 20
+
+
+def test_the_rehearsal_converges_with_a_tool_and_the_camera_following_the_arm(
+    taught: Path, tmp_path: Path
+) -> None:
+    """``--camera sim`` renders at the joint angles the (emulated) arm reports: the loop closes.
+
+    With a TCP offset that rotates the tool frame, the twist goes out in the TCP frame and the
+    emulator turns it back: a wrong frame would not converge. Measured in the controller.
+    """
+    from geoservo.files import load_target
+    from geoservo.robot.model import ArmModel, forward_kinematics
+
+    rig = Rig(q=tuple(INITIAL_Q["pose2"]))
+    tool = ("--tcp-offset", "0.01", "0", "0.08", "0", "0.4", "0.2")
+    out = tmp_path / "out"
+    rc = rig.servo(taught, out, "--max-time", "25", "--mode", "pose", *tool, camera="sim")
+    s = assert_whole(out)
+    assert rc == 0 and s["error"] is None and s["converged"], s
+    assert_stopped(rig)
+    model = ArmModel.build()
+    T_reached = forward_kinematics(model, model.create_data(), rig.q_later).matrix
+    T_taught = load_target(taught).pose
+    assert T_taught is not None
+    err_mm = 1000.0 * np.linalg.norm(T_reached[:3, 3] - T_taught[:3, 3])
+    cos = (np.trace(T_reached[:3, :3].T @ T_taught[:3, :3]) - 1.0) / 2.0
+    err_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    assert err_mm < 2.0 and err_deg < 0.2, (err_mm, err_deg)
+    # the offset went to the controller, and was put back afterwards
+    written = rig.writes(Reg.SET_TCP_OFFSET)[0].values
+    assert written == pytest.approx((10.0, 0.0, 80.0, 0.0, 0.4, 0.2), abs=1e-4)
+    assert rig.c.tcp_offset == pytest.approx([0.0] * 6)
