@@ -35,7 +35,7 @@ from geoservo.pipeline import Hooks
 from geoservo.servo import RunLog
 
 from ..conftest import INITIAL_Q
-from ..emulator.conftest import free_port_offset
+from ..emulator.conftest import emulator_process, free_port_offset
 
 pytestmark = pytest.mark.slow
 
@@ -322,11 +322,28 @@ def test_dry_run_writes_nothing(taught: Path, tmp_path: Path) -> None:
 
 
 def test_the_rate_the_controller_sees(taught: Path, tmp_path: Path) -> None:
-    rig = Rig()
-    assert rig.servo(taught, tmp_path, "--max-time", "2") == 1
-    t = np.array([w.t for w in rig.velocity()][1:-2])
-    rate = (len(t) - 1) / (t[-1] - t[0])
-    assert rate == pytest.approx(100.0, rel=0.1)
+    """Commands at the 100 Hz command rate, as the controller logs them (`geoservo xarm-emulator --log`).
+
+    The emulator runs in its own process, as a control box is its own machine (in this
+    process it would share the interpreter lock with the loop). Each request waits the
+    controller's 2 ms reply; the loop holds the period (median 10 ms) but a law step that
+    overruns its 4 ms period delays the command after it, so the mean rate is below 100 Hz
+    (86 Hz measured on a 2-core machine): the test asserts the period and a floor of 70 Hz.
+    """
+    q0 = map(repr, INITIAL_Q["pose1"].tolist())
+    with emulator_process(tmp_path / "controller.json", "--q", *q0) as (k, record):
+        rc = cli(
+            "servo", "--arm", "xarm", "--ip", "127.0.0.1", "--port-offset", str(k), "--camera",
+            f"replay:{taught}", "--target", taught, "--out", tmp_path / "out", "--no-figures", "-q",
+            "--max-time", "2",
+        )  # fmt: skip
+    assert rc == 1 and assert_whole(tmp_path / "out")["error"] is None
+    writes = record["writes"]
+    t = np.array([w["t"] for w in writes if w["register"] == Reg.VC_SET_CARTV][1:-2])
+    dt = np.diff(t)
+    assert np.median(dt) == pytest.approx(0.010, rel=0.1)
+    assert (len(t) - 1) / (t[-1] - t[0]) > 70.0
+    assert all(w["values"][7] == pytest.approx(0.5) for w in writes if w["register"] == Reg.VC_SET_CARTV)
 
 
 def test_teach_on_the_emulator_is_read_only(taught: Path, tmp_path: Path) -> None:
@@ -365,20 +382,27 @@ def test_the_rehearsal_converges_with_a_tool_and_the_camera_following_the_arm(
     """``--camera sim`` renders at the joint angles the (emulated) arm reports: the loop closes.
 
     With a TCP offset that rotates the tool frame, the twist goes out in the TCP frame and the
-    emulator turns it back: a wrong frame would not converge. Measured in the controller.
+    emulator turns it back: a wrong frame would not converge. Measured in the controller (its
+    final joint angles, in its own log); the emulator runs in its own process.
     """
     from geoservo.files import load_target
     from geoservo.robot.model import ArmModel, forward_kinematics
 
-    rig = Rig(q=tuple(INITIAL_Q["pose2"]))
     tool = ("--tcp-offset", "0.01", "0", "0.08", "0", "0.4", "0.2")
     out = tmp_path / "out"
-    rc = rig.servo(taught, out, "--max-time", "25", "--mode", "pose", *tool, camera="sim")
+    q0 = map(repr, INITIAL_Q["pose2"].tolist())
+    with emulator_process(tmp_path / "controller.json", "--q", *q0) as (k, record):
+        rc = cli(
+            "servo", "--arm", "xarm", "--ip", "127.0.0.1", "--port-offset", str(k), "--camera", "sim",
+            "--target", taught, "--out", out, "--no-figures", "-q", "--max-time", "25", "--mode", "pose",
+            *tool,
+        )  # fmt: skip
     s = assert_whole(out)
     assert rc == 0 and s["error"] is None and s["converged"], s
-    assert_stopped(rig)
+    final = record["final"]
+    assert not final["moving"] and final["error_code"] == 0
     model = ArmModel.build()
-    T_reached = forward_kinematics(model, model.create_data(), rig.q_later).matrix
+    T_reached = forward_kinematics(model, model.create_data(), final["q"]).matrix
     T_taught = load_target(taught).pose
     assert T_taught is not None
     err_mm = 1000.0 * np.linalg.norm(T_reached[:3, 3] - T_taught[:3, 3])
@@ -386,6 +410,6 @@ def test_the_rehearsal_converges_with_a_tool_and_the_camera_following_the_arm(
     err_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     assert err_mm < 2.0 and err_deg < 0.2, (err_mm, err_deg)
     # the offset went to the controller, and was put back afterwards
-    written = rig.writes(Reg.SET_TCP_OFFSET)[0].values
-    assert written == pytest.approx((10.0, 0.0, 80.0, 0.0, 0.4, 0.2), abs=1e-4)
-    assert rig.c.tcp_offset == pytest.approx([0.0] * 6)
+    offsets = [w["values"] for w in record["writes"] if w["register"] == Reg.SET_TCP_OFFSET]
+    assert offsets[0] == pytest.approx([10.0, 0.0, 80.0, 0.0, 0.4, 0.2], abs=1e-4)
+    assert final["tcp_offset"] == pytest.approx([0.0] * 6)

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from geoservo.emulator.controller import PAPER_POSE_1, ControllerSettings
 from geoservo.emulator.server import FAULTS, ScheduledFault, XArmEmulator
+from geoservo.files import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +66,35 @@ def register(sub: Any) -> None:
     e.add_argument(
         "--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)"
     )
+    e.add_argument(
+        "--log", type=Path, default=None, metavar="FILE.json",
+        help="on exit, write what the controller saw (every write, with its time, and the events)",
+    )  # fmt: skip
     e.set_defaults(func=cmd_xarm_emulator)
+
+
+def write_log(emulator: XArmEmulator, path: Path) -> None:
+    """What the controller saw, as JSON: writes ``{t, register, values, error_code}`` and events."""
+    c = emulator.controller
+    with c.lock:
+        data = {
+            "writes": [
+                {"t": w.t, "register": w.register, "values": list(w.values), "error_code": w.error_code}
+                for w in c.writes
+            ],
+            "events": [{"t": t, "what": what} for t, what in c.events],
+            "requests": {str(k): v for k, v in sorted(emulator.requests.items())},
+            "final": {
+                "q": [float(a) for a in c.q],
+                "moving": c.moving,
+                "error_code": c.error_code,
+                "tcp_offset": list(c.tcp_offset),
+                "tcp_load": list(c.tcp_load),
+                "collision_sensitivity": c.collision_sensitivity,
+                "reduced_on": c.reduced_on,
+            },
+        }
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 def cmd_xarm_emulator(args: argparse.Namespace, **_: Any) -> int:
@@ -99,6 +130,8 @@ def cmd_xarm_emulator(args: argparse.Namespace, **_: Any) -> int:
         signal.signal(signal.SIGTERM, previous)
         emulator.stop()
     c = emulator.controller
+    if args.log is not None:
+        write_log(emulator, args.log)
     sys.stdout.write(
         f"xarm-emulator stopped: {len(c.writes)} writes, error C{c.error_code}, {len(c.events)} events\n"
     )
