@@ -31,9 +31,11 @@ from geoservo.errors import ScenarioError
 from geoservo.hardware.errors import HardwareError, MissingExtraError, SafetyError
 
 _CAMERA_HELP = (
-    "depth camera: sim, realsense, or replay:PATH where PATH is an npz file (a target / "
-    "reference frame or a recording), a directory (its *.npz in name order), or a "
-    "comma-separated list of them, e.g. replay:initial_pose_1.npz,initial_pose_2.npz"
+    "depth camera: sim, realsense, file:REC.db3 or file:REC.bag (a RealSense recording played "
+    "by librealsense, looping, with the live camera's filters; docs/realsense.md), or "
+    "replay:PATH where PATH is an npz file (a target / reference frame or a recording), a "
+    "directory (its *.npz in name order), or a comma-separated list of them, e.g. "
+    "replay:initial_pose_1.npz,initial_pose_2.npz"
 )
 
 
@@ -325,7 +327,7 @@ def register(subparsers: Any) -> None:
             "Simulated arm: starts at --start, else at a replay's first recorded joint "
             "angles, else at the scenario's first initial pose (paper: pose1); torque drive by "
             "default (the scenario's), SimPacer. xArm: velocity drive, real-time pacing, starts "
-            "where it is. A replay camera loops. Writes OUT/summary.json, OUT/trajectories.npz "
+            "where it is. A replay or file: camera loops. Writes OUT/summary.json, OUT/trajectories.npz "
             "and OUT/figures/. Exit 0 converged, 1 not converged or stopped by a failure, "
             "2 bad input, 130 interrupted, 143 terminated (SIGTERM). Safety flags override the "
             "target file's and the scenario's [safety] settings, only when given."

@@ -3,8 +3,10 @@
 Arms: :class:`SimArmConfig` (the MuJoCo plant of the scenario) and
 :class:`~geoservo.hardware.xarm.XArmConfig` (a UFactory xArm). Cameras:
 :class:`SimCameraConfig` (the renderer riding on the simulated arm),
-:class:`~geoservo.hardware.realsense.RealSenseConfig` and :class:`ReplayConfig` (recorded
-npz files). :func:`parse_camera` turns the command line's ``sim`` / ``realsense`` /
+:class:`~geoservo.hardware.realsense.RealSenseConfig` (a connected RealSense),
+:class:`~geoservo.hardware.realsense_file.RealSenseFileConfig` (a RealSense ``.db3`` / ``.bag``
+recording played by librealsense) and :class:`ReplayConfig` (recorded npz files).
+:func:`parse_camera` turns the command line's ``sim`` / ``realsense`` / ``file:REC.db3`` /
 ``replay:PATH[,PATH...]`` into one of them; :func:`make_camera` and :func:`make_arm` build
 the device, looking the builder up by the config's type (a new backend is one config
 class and one builder).
@@ -23,6 +25,7 @@ from numpy.typing import ArrayLike
 from geoservo.errors import FileFormatError, ScenarioError
 from geoservo.hardware.interfaces import Arm, DepthCamera
 from geoservo.hardware.realsense import RealSenseConfig
+from geoservo.hardware.realsense_file import RECORDING_SUFFIXES, RealSenseFileConfig
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.hardware.xarm import XArmConfig
 
@@ -71,31 +74,58 @@ class ReplayConfig:
 
 
 ArmConfig = SimArmConfig | XArmConfig
-CameraConfig = SimCameraConfig | RealSenseConfig | ReplayConfig
+CameraConfig = SimCameraConfig | RealSenseConfig | RealSenseFileConfig | ReplayConfig
 
 
 def parse_camera(text: str) -> CameraConfig:
-    """``sim``, ``realsense`` or ``replay:PATH[,PATH...]`` as a camera config.
+    """``sim``, ``realsense``, ``file:REC.db3`` / ``file:REC.bag`` or ``replay:PATH[,PATH...]``
+    as a camera config.
+
+    ``file:`` plays a RealSense recording through librealsense, looping, with the live
+    camera's filters (:class:`~geoservo.hardware.realsense_file.RealSenseFileConfig`).
 
     Raises:
-        DeviceConfigError: anything else (the message lists the accepted forms).
+        DeviceConfigError: a ``file:`` that does not exist or is not a ``.db3`` / ``.bag``, or
+            anything else (the message lists the accepted forms).
     """
     s = text.strip()
     if s == "sim":
         return SimCameraConfig()
     if s == "realsense":
         return RealSenseConfig()
+    if s.startswith("file:"):
+        return _file_camera(s[len("file:") :].strip())
     if s.startswith("replay:"):
         parts = [p.strip() for p in s[len("replay:") :].split(",") if p.strip()]
         return ReplayConfig(tuple(Path(p) for p in parts))
     raise DeviceConfigError(
-        f"unknown camera {text!r}: use sim, realsense, or replay:PATH "
-        "(PATH an npz file, a directory of them, or a comma-separated list)"
+        f"unknown camera {text!r}: use sim, realsense, file:REC.db3 / file:REC.bag (a RealSense "
+        "recording), or replay:PATH (PATH an npz file, a directory of them, or a comma-separated list)"
     )
 
 
+def _file_camera(path: str) -> RealSenseFileConfig:
+    if not path:
+        raise DeviceConfigError("file: needs a RealSense recording, e.g. --camera file:session.db3")
+    try:
+        config = RealSenseFileConfig(Path(path))
+    except ValueError as exc:
+        raise DeviceConfigError(str(exc)) from exc
+    _check_recording(config)
+    return config
+
+
+def _check_recording(config: RealSenseFileConfig) -> None:
+    if not config.path.is_file():
+        what = "is a directory" if config.path.is_dir() else "does not exist"
+        raise DeviceConfigError(
+            f"--camera {config}: {config.path} {what}; give a RealSense recording "
+            f"({' or '.join(RECORDING_SUFFIXES)} file, e.g. from realsense-viewer or rs.recorder)"
+        )
+
+
 def camera_name(config: CameraConfig) -> str:
-    """How the command line spells ``config`` (``sim``, ``realsense``, ``replay:...``)."""
+    """How the command line spells ``config`` (``sim``, ``realsense``, ``file:...``, ``replay:...``)."""
     return "realsense" if isinstance(config, RealSenseConfig) else str(config)
 
 
@@ -142,6 +172,17 @@ def _realsense(config: RealSenseConfig, ctx: DeviceContext) -> DepthCamera:
     return RealSenseCamera(replace(config, timeout_ms=max(1, int(timeout))), rs_module=ctx.rs_module)
 
 
+def _realsense_file(config: RealSenseFileConfig, ctx: DeviceContext) -> DepthCamera:
+    from geoservo.hardware.realsense_file import open_recording
+
+    _check_recording(config)
+    timeout = min(REALSENSE_TIMEOUT_MS, float(config.realsense.timeout_ms))
+    if ctx.depth_timeout_ms is not None:
+        timeout = min(timeout, ctx.depth_timeout_ms)
+    rs_config = replace(config.realsense, timeout_ms=max(1, int(timeout)))
+    return open_recording(replace(config, realsense=rs_config), rs_module=ctx.rs_module)
+
+
 def _replay(config: ReplayConfig, ctx: DeviceContext) -> DepthCamera:
     from geoservo.hardware.replay import ReplayCamera
 
@@ -175,6 +216,7 @@ def _xarm(config: XArmConfig, ctx: DeviceContext) -> Arm:
 _CAMERAS: dict[type, Callable[[Any, DeviceContext], DepthCamera]] = {
     SimCameraConfig: _sim_camera,
     RealSenseConfig: _realsense,
+    RealSenseFileConfig: _realsense_file,
     ReplayConfig: _replay,
 }
 _ARMS: dict[type, Callable[[Any, DeviceContext], Arm]] = {SimArmConfig: _sim_arm, XArmConfig: _xarm}
@@ -222,6 +264,8 @@ __all__ = [
     "CameraConfig",
     "DeviceConfigError",
     "DeviceContext",
+    "RealSenseConfig",
+    "RealSenseFileConfig",
     "ReplayConfig",
     "SimArmConfig",
     "SimCameraConfig",

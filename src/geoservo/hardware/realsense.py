@@ -12,23 +12,39 @@ height``). librealsense places integer pixel coordinates at pixel centres
 (its align and deprojection code works that way), which is geoservo's
 convention too, so ``cx = ppx`` and ``cy = ppy`` without a half-pixel shift.
 
-``pyrealsense2`` is imported lazily; without the ``realsense`` extra,
-constructing the camera raises :class:`~geoservo.hardware.errors.MissingExtraError`.
+Where the frames come from is a :class:`FrameSource`: :class:`PipelineSource`
+(``rs.pipeline``, the connected camera of :class:`RealSenseConfig`; the default, what
+``--camera realsense`` runs), :class:`SensorSource` (one sensor read through an
+``rs.frame_queue``: a ``rs.software_device`` fed by hand, which ``rs.pipeline`` does not
+list; the tests run the real library this way) or
+:class:`~geoservo.hardware.realsense_file.PlaybackSource` (a ``.db3`` / ``.bag`` recording,
+``--camera file:REC.db3``). The filters and the conversion are the same for all three.
+
+``pyrealsense2`` is imported lazily (:func:`load_pyrealsense2`); without the ``realsense``
+extra, constructing the camera raises :class:`~geoservo.hardware.errors.MissingExtraError`.
+The ``pyrealsense2`` wheels need ``libusb-1.0.so.0`` and do not ship it: where the system
+has none, the copy of the ``libusb-package`` wheel (part of the extra) is loaded first.
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics, depth_to_metres
-from geoservo.hardware.errors import NotConnectedError, RealSenseError, require_extra
+from geoservo.hardware.errors import (
+    MissingExtraError,
+    NotConnectedError,
+    RealSenseError,
+    require_extra,
+)
 from geoservo.hardware.interfaces import DepthFrame, Device
 
 log = logging.getLogger(__name__)
@@ -91,23 +107,62 @@ class RealSenseConfig:
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0 or self.fps <= 0:
             raise ValueError(
-                f"realsense width/height/fps must be positive, got "
-                f"{self.width}x{self.height} @ {self.fps}"
+                f"realsense width/height/fps must be positive, got {self.width}x{self.height} @ {self.fps}"
             )
         if self.timeout_ms <= 0:
             raise ValueError(f"realsense.timeout_ms must be positive, got {self.timeout_ms}")
         if self.hole_filling_mode not in (0, 1, 2):
-            raise ValueError(
-                f"realsense.hole_filling_mode must be 0, 1 or 2, got {self.hole_filling_mode}"
-            )
+            raise ValueError(f"realsense.hole_filling_mode must be 0, 1 or 2, got {self.hole_filling_mode}")
         if self.timestamp not in ("device", "host"):
-            raise ValueError(
-                f"realsense.timestamp must be 'device' or 'host', got {self.timestamp!r}"
-            )
+            raise ValueError(f"realsense.timestamp must be 'device' or 'host', got {self.timestamp!r}")
+
+
+def _preload_libusb() -> bool:
+    """Load the ``libusb-1.0`` shipped by the ``libusb-package`` wheel, globally.
+
+    ``pyrealsense2`` wheels link against ``libusb-1.0.so.0`` but do not ship it; on a
+    system without libusb the import fails. Loading the wheel's copy with
+    ``RTLD_GLOBAL`` (its soname is ``libusb-1.0.so.0``) satisfies that dependency.
+    Returns whether a library was loaded (``False``: ``libusb_package`` is absent, ships
+    no library, or it failed to load).
+    """
+    try:
+        import libusb_package
+    except ImportError:
+        return False
+    path = libusb_package.get_library_path()
+    if path is None:
+        return False
+    try:
+        ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+    except OSError as exc:
+        log.debug("could not load %s: %s", path, exc)
+        return False
+    log.debug("loaded libusb from %s for pyrealsense2", path)
+    return True
+
+
+def load_pyrealsense2(component: str = "the RealSense camera") -> ModuleType:
+    """Import ``pyrealsense2``, loading ``libusb-package``'s libusb if the import needs it.
+
+    The system's libusb is used when there is one (the plain import succeeds); only when
+    the import fails for want of libusb is the wheel's copy loaded and the import
+    retried, silently skipped if ``libusb_package`` is not installed.
+
+    Raises:
+        MissingExtraError: ``pyrealsense2`` is absent, or fails to import (the message
+            names the ``realsense`` extra and the reason).
+    """
+    try:
+        return require_extra("pyrealsense2", component, "realsense")
+    except MissingExtraError as exc:
+        if "libusb" not in str(exc) or not _preload_libusb():
+            raise
+    return require_extra("pyrealsense2", component, "realsense")
 
 
 def _load_rs() -> ModuleType:
-    return require_extra("pyrealsense2", "the RealSense camera", "realsense")
+    return load_pyrealsense2()
 
 
 def build_filters(rs: Any, config: RealSenseConfig) -> list[tuple[str, Any]]:
@@ -139,6 +194,167 @@ def build_filters(rs: Any, config: RealSenseConfig) -> list[tuple[str, Any]]:
     return chain
 
 
+@dataclass(frozen=True)
+class StreamInfo:
+    """What a :class:`FrameSource` reports once its depth stream runs.
+
+    Attributes:
+        depth_scale: metres per z16 unit, as the device reports it.
+        profile: the depth stream profile (``rs.stream_profile``; its
+            ``as_video_stream_profile().get_intrinsics()`` gives the intrinsics).
+        what: the stream in words, for log and error messages.
+        looping: the source starts again after its last frame (a repeating playback): the
+            camera then keeps ``t`` and ``index`` increasing across the restart.
+    """
+
+    depth_scale: float
+    profile: Any
+    what: str
+    looping: bool = False
+
+
+class FrameSource(Protocol):
+    """Where :class:`RealSenseCamera` gets its z16 depth frames from.
+
+    :class:`PipelineSource` (``rs.pipeline``, a connected camera) is the default;
+    :class:`SensorSource` reads one sensor through an ``rs.frame_queue`` (a
+    ``rs.software_device``, which ``rs.pipeline`` cannot open);
+    :class:`geoservo.hardware.realsense_file.PlaybackSource` plays a recording.
+    """
+
+    def start(self) -> StreamInfo:
+        """Start streaming depth.
+
+        Raises:
+            RealSenseError: the stream could not be started (the message says why and what to check).
+        """
+        ...
+
+    def wait_for_depth(self, timeout_ms: int) -> Any:
+        """The next depth frame (``rs.depth_frame``; falsy if a frameset held none).
+
+        Raises:
+            RuntimeError: no frame within ``timeout_ms`` (librealsense's own error).
+        """
+        ...
+
+    def stop(self) -> None:
+        """Stop streaming (called once per successful :meth:`start`)."""
+        ...
+
+
+class PipelineSource:
+    """Depth from a connected camera through ``rs.pipeline`` (what ``--camera realsense`` runs).
+
+    Streams ``config.width x config.height`` z16 at ``config.fps`` from the camera with
+    serial ``config.serial`` (or the first one found).
+    """
+
+    def __init__(self, rs: Any, config: RealSenseConfig) -> None:
+        self._rs = rs
+        self.config = config
+        self._pipeline: Any = None
+
+    def start(self) -> StreamInfo:
+        rs, cfg = self._rs, self.config
+        pipeline = rs.pipeline()
+        rs_cfg = rs.config()
+        if cfg.serial:
+            rs_cfg.enable_device(cfg.serial)
+        rs_cfg.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
+        what = f"depth {cfg.width}x{cfg.height} z16 @ {cfg.fps} fps" + (
+            f" on camera {cfg.serial}" if cfg.serial else ""
+        )
+        try:
+            profile = pipeline.start(rs_cfg)
+        except RuntimeError as exc:
+            raise RealSenseError(
+                f"could not start the RealSense stream ({what}): {exc}. Hint: check that the "
+                "camera is on a USB 3 port, that no other program holds it, and that the mode "
+                "is supported (rs-enumerate-devices)"
+            ) from exc
+        try:
+            scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+            depth = profile.get_stream(rs.stream.depth)
+        except BaseException:
+            pipeline.stop()
+            raise
+        self._pipeline = pipeline
+        return StreamInfo(scale, depth, what)
+
+    def wait_for_depth(self, timeout_ms: int) -> Any:
+        return self._pipeline.wait_for_frames(timeout_ms).get_depth_frame()
+
+    def stop(self) -> None:
+        pipeline, self._pipeline = self._pipeline, None
+        if pipeline is not None:
+            pipeline.stop()
+
+
+class SensorSource:
+    """Depth from one sensor, opened on ``profile`` and read through an ``rs.frame_queue``.
+
+    For a ``rs.software_device`` (frames injected with ``on_video_frame``), which
+    ``rs.pipeline`` does not list, and for any sensor used without a pipeline (a
+    ``rs.recorder``'s sensor records what it reads). The depth scale is the sensor's (its
+    ``depth_units`` option).
+
+    Args:
+        rs: the ``pyrealsense2`` module.
+        sensor: the depth sensor (``rs.sensor`` / ``rs.software_sensor``).
+        profile: the z16 depth stream profile to open.
+        capacity: frames the queue holds; a new frame then drops the oldest (a software
+            device injecting 5 frames into a queue of 2 is read as frames 4 and 5).
+
+    Not for a recording's playback device: played not in real time into a full
+    ``frame_queue``, librealsense 2.59 deadlocks (the reader's ``wait_for_frame`` too);
+    :class:`~geoservo.hardware.realsense_file.PlaybackSource` goes through ``rs.pipeline``.
+    """
+
+    def __init__(self, rs: Any, sensor: Any, profile: Any, *, capacity: int = 16) -> None:
+        self._rs = rs
+        self.sensor = sensor
+        self.profile = profile
+        self.capacity = capacity
+        self._queue: Any = None
+
+    def start(self) -> StreamInfo:
+        vp = self.profile.as_video_stream_profile()
+        what = f"depth {vp.width()}x{vp.height()} @ {vp.fps()} fps on sensor {self.sensor.name!r}"
+        try:
+            if self.sensor.is_depth_sensor():
+                scale = float(self.sensor.as_depth_sensor().get_depth_scale())
+            else:  # e.g. a recorder's wrapper of a depth sensor: the same option
+                scale = float(self.sensor.get_option(self._rs.option.depth_units))
+            queue = self._rs.frame_queue(self.capacity, keep_frames=True)
+            self.sensor.open(self.profile)
+        except RuntimeError as exc:
+            raise RealSenseError(
+                f"could not open the RealSense sensor ({what}): {exc}. Hint: the sensor needs a "
+                "z16 depth profile and a depth_units option"
+            ) from exc
+        try:
+            self.sensor.start(queue)
+        except RuntimeError as exc:
+            self.sensor.close()
+            raise RealSenseError(f"could not start the RealSense sensor ({what}): {exc}") from exc
+        self._queue = queue
+        return StreamInfo(scale, self.profile, what)
+
+    def wait_for_depth(self, timeout_ms: int) -> Any:
+        frame = self._queue.wait_for_frame(timeout_ms)
+        return frame.as_depth_frame() if frame.is_depth_frame() else None
+
+    def stop(self) -> None:
+        if self._queue is None:
+            return
+        self._queue = None
+        try:
+            self.sensor.stop()
+        finally:
+            self.sensor.close()
+
+
 class RealSenseCamera(Device):
     """A :class:`~geoservo.hardware.interfaces.DepthCamera` on an Intel RealSense.
 
@@ -147,6 +363,10 @@ class RealSenseCamera(Device):
         rs_module: the ``pyrealsense2`` module (default: imported here, raising
             :class:`MissingExtraError` without the ``realsense`` extra). Tests pass a fake.
         clock: host clock for ``timestamp="host"``, s.
+        source: where the frames come from (default: :class:`PipelineSource`, the camera
+            of ``config``); a :class:`SensorSource` on a software device in tests, a
+            :class:`~geoservo.hardware.realsense_file.PlaybackSource` for a recording.
+            The filters of ``config`` run on every source's frames alike.
     """
 
     def __init__(
@@ -155,14 +375,17 @@ class RealSenseCamera(Device):
         *,
         rs_module: Any = None,
         clock: Callable[[], float] = time.monotonic,
+        source: FrameSource | None = None,
     ) -> None:
         self.config = config if config is not None else RealSenseConfig()
         self._rs: Any = rs_module if rs_module is not None else _load_rs()
         self._clock = clock
-        self._pipeline: Any = None
+        self.source: FrameSource = source if source is not None else PipelineSource(self._rs, self.config)
+        self._running = False
         self._intrinsics: CameraIntrinsics | None = None
         self._depth_scale: float | None = None
         self._filters: list[tuple[str, Any]] = []
+        self._unwrap: _Unwrap | None = None
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -185,30 +408,16 @@ class RealSenseCamera(Device):
 
     def connect(self) -> None:
         """Start the depth stream and read the depth scale and the intrinsics."""
-        if self._pipeline is not None:
+        if self._running:
             return
-        rs, cfg = self._rs, self.config
-        pipeline = rs.pipeline()
-        rs_cfg = rs.config()
-        if cfg.serial:
-            rs_cfg.enable_device(cfg.serial)
-        rs_cfg.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
-        what = f"depth {cfg.width}x{cfg.height} z16 @ {cfg.fps} fps" + (
-            f" on camera {cfg.serial}" if cfg.serial else ""
-        )
+        cfg = self.config
+        info = self.source.start()
         try:
-            profile = pipeline.start(rs_cfg)
-        except RuntimeError as exc:
-            raise RealSenseError(
-                f"could not start the RealSense stream ({what}): {exc}. Hint: check that the "
-                "camera is on a USB 3 port, that no other program holds it, and that the mode "
-                "is supported (rs-enumerate-devices)"
-            ) from exc
-        try:
-            scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+            scale = info.depth_scale
             if not (np.isfinite(scale) and scale > 0):
                 raise RealSenseError(f"RealSense reported an invalid depth scale {scale}")
-            intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
+            vp = info.profile.as_video_stream_profile()
+            intr = vp.get_intrinsics()
             intrinsics = CameraIntrinsics(
                 width=int(intr.width),
                 height=int(intr.height),
@@ -219,17 +428,19 @@ class RealSenseCamera(Device):
                 min_range=cfg.min_range,
                 max_range=cfg.max_range,
             )
-            filters = build_filters(rs, cfg)
+            filters = build_filters(self._rs, cfg)
+            unwrap = _Unwrap(1.0 / float(vp.fps())) if info.looping else None
         except BaseException:
-            pipeline.stop()
+            self.source.stop()
             raise
-        self._pipeline = pipeline
+        self._running = True
         self._depth_scale = scale
         self._intrinsics = intrinsics
         self._filters = filters
+        self._unwrap = unwrap
         log.info(
             "RealSense started (%s): depth scale %g m, fx=%.1f fy=%.1f cx=%.1f cy=%.1f, filters %s",
-            what,
+            info.what,
             scale,
             intrinsics.fx,
             intrinsics.fy,
@@ -244,17 +455,15 @@ class RealSenseCamera(Device):
         Raises:
             TimeoutError: no frame within ``config.timeout_ms``.
             RealSenseError: not connected, or a frame without depth / of the wrong shape.
+            EndOfRecording: a non-repeating playback has played its last frame.
         """
-        if self._pipeline is None:
+        if not self._running:
             raise RealSenseError("RealSense camera is not connected: call connect() first")
         try:
-            frames = self._pipeline.wait_for_frames(self.config.timeout_ms)
+            frame = self.source.wait_for_depth(self.config.timeout_ms)
         except RuntimeError as exc:
-            raise TimeoutError(
-                f"no RealSense frame within {self.config.timeout_ms} ms: {exc}"
-            ) from exc
+            raise TimeoutError(f"no RealSense frame within {self.config.timeout_ms} ms: {exc}") from exc
         t_host = self._clock()
-        frame = frames.get_depth_frame()
         if not frame:
             raise RealSenseError("RealSense frameset holds no depth frame")
         for _, f in self._filters:
@@ -270,18 +479,52 @@ class RealSenseCamera(Device):
             raise RealSenseError(f"RealSense depth frame is {raw.dtype}, expected z16 (uint16)")
         depth = depth_to_metres(raw, self.depth_scale)
         # device: frame.get_timestamp() is in ms on the camera's clock
-        t = t_host if self.config.timestamp == "host" else float(frame.get_timestamp()) / 1000.0
-        return DepthFrame(t=t, depth=depth, intrinsics=intr, index=int(frame.get_frame_number()))
+        t_device = float(frame.get_timestamp()) / 1000.0
+        index = int(frame.get_frame_number())
+        if self._unwrap is not None:
+            t_device, index = self._unwrap(t_device, index)
+        t = t_host if self.config.timestamp == "host" else t_device
+        return DepthFrame(t=t, depth=depth, intrinsics=intr, index=index)
 
     def disconnect(self) -> None:
         """Stop the stream (idempotent)."""
-        pipeline, self._pipeline = self._pipeline, None
+        running, self._running = self._running, False
         self._filters = []
-        if pipeline is not None:
+        if running:
             try:
-                pipeline.stop()
+                self.source.stop()
             except RuntimeError as exc:
-                log.warning("RealSense pipeline.stop() failed: %s", exc)
+                log.warning("RealSense stop failed: %s", exc)
 
 
-__all__ = ["RealSenseCamera", "RealSenseConfig", "build_filters"]
+class _Unwrap:
+    """Keeps a repeating playback's timestamps and frame numbers increasing.
+
+    Each restart (a frame number not above the last one) continues one frame period
+    after the last frame, as :class:`~geoservo.hardware.replay.ReplayCamera` does.
+    """
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._last: tuple[float, int] | None = None  # the last frame as recorded
+        self._dt = 0.0
+        self._dn = 0
+
+    def __call__(self, t: float, index: int) -> tuple[float, int]:
+        if self._last is not None and index <= self._last[1]:
+            self._dt += self._last[0] + self.period_s - t
+            self._dn += self._last[1] + 1 - index
+        self._last = (t, index)
+        return t + self._dt, index + self._dn
+
+
+__all__ = [
+    "FrameSource",
+    "PipelineSource",
+    "RealSenseCamera",
+    "RealSenseConfig",
+    "SensorSource",
+    "StreamInfo",
+    "build_filters",
+    "load_pyrealsense2",
+]
