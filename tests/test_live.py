@@ -370,7 +370,8 @@ def test_bad_target_files(taught: Path, tmp_path: Path, capsys: Any) -> None:
 def test_bad_option_combinations(taught: Path, tmp_path: Path, capsys: Any) -> None:
     _, hooks = xarm_hooks()
     base = ("servo", "--target", taught, "--out", tmp_path, "-q")
-    assert cli(*base, "--arm", "xarm", "--camera", "sim", "--ip", "1.2.3.4", hooks=hooks) == 2
+    teach = ("teach", "--out", tmp_path / "t.npz", "--arm", "xarm", "--camera", "sim", "--ip", "1.2.3.4")
+    assert cli(*teach, hooks=hooks) == 2
     assert "--camera sim" in one_line_error(capsys)
     cam = f"replay:{taught}"
     assert cli(*base, "--arm", "xarm", "--camera", cam, hooks=hooks) == 2

@@ -157,7 +157,10 @@ class DeviceContext:
 
 def _sim_camera(config: SimCameraConfig, ctx: DeviceContext) -> DepthCamera:
     if ctx.sim is None:
-        raise DeviceConfigError("--camera sim needs --arm sim (the simulated camera rides on it)")
+        raise DeviceConfigError(
+            "--camera sim needs a simulated arm here (teach: --arm sim); with --arm xarm only servo "
+            "takes it, rendering at the arm's joint angles where the target was taught"
+        )
     from geoservo.sim.simulator import SimCamera
 
     return SimCamera(ctx.sim)
