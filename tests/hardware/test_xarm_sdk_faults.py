@@ -413,3 +413,130 @@ def test_the_rehearsal_converges_with_a_tool_and_the_camera_following_the_arm(
     offsets = [w["values"] for w in record["writes"] if w["register"] == Reg.SET_TCP_OFFSET]
     assert offsets[0] == pytest.approx([10.0, 0.0, 80.0, 0.0, 0.4, 0.2], abs=1e-4)
     assert final["tcp_offset"] == pytest.approx([0.0] * 6)
+
+
+# ----- the rest of the fault table: the law, the camera, the host, the limits ----------------
+
+
+def test_nan_from_the_law_never_reaches_the_controller(
+    taught: Path, tmp_path: Path, monkeypatch: Any, capsys: Any
+) -> None:
+    import geoservo.pipeline as pipeline
+    from geoservo.control.servo_law import Command
+
+    real_build = pipeline.build_law
+
+    class PoisonedLaw:
+        """The real law, whose twist turns NaN after 40 steps."""
+
+        def __init__(self, law: Any) -> None:
+            self._law, self.n = law, 0
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(self._law, name)
+
+        def step(self, *args: Any, **kwargs: Any) -> Any:
+            cmd, st = self._law.step(*args, **kwargs)
+            self.n += 1
+            if self.n > 40:
+                cmd = Command(**{**cmd.__dict__, "twist": np.full(6, np.nan)})
+            return cmd, st
+
+    def poisoned(scenario: Any, model: Any) -> Any:
+        return PoisonedLaw(real_build(scenario, model))
+
+    monkeypatch.setattr(pipeline, "build_law", poisoned)
+    rig = Rig()
+    assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
+    assert rig.moved()
+    assert_stopped(rig)
+    assert all(np.all(np.isfinite(w.speeds)) for w in rig.velocity()), "NaN reached the controller"
+    assert "non-finite" in assert_whole(tmp_path)["error"]
+    assert "UnsafeCommandError" in error_line(capsys)
+
+
+def _fake_camera(repeat_last: bool) -> Any:
+    from .fakes import FakeFrame, make_fake_rs
+
+    data = np.full((480, 640), 500, dtype=np.uint16)
+    rs, _state = make_fake_rs([FakeFrame(data, 33.3 * k, k) for k in range(8)], repeat_last=repeat_last)
+    return rs
+
+
+@pytest.mark.parametrize(("repeat_last", "cause"), [(False, "no RealSense frame"), (True, "depth watchdog")])
+def test_the_camera_stops_or_goes_stale(
+    taught: Path, tmp_path: Path, capsys: Any, repeat_last: bool, cause: str
+) -> None:
+    """The camera (a stand-in module: the arm is under test here) stops; the arm stops."""
+    rig = Rig()
+    rig.hooks = Hooks(rs_module=_fake_camera(repeat_last), on_frame=rig.hooks.on_frame)
+    assert rig.servo(taught, tmp_path, "--max-time", "5", camera="realsense") == 1
+    assert rig.moved()
+    assert_stopped(rig)
+    assert rig.velocity()[-1].speeds == pytest.approx((0.0,) * 6)
+    assert cause in assert_whole(tmp_path)["error"]
+    assert cause.split()[-1] in error_line(capsys)
+
+
+def test_the_host_loop_stalls(taught: Path, tmp_path: Path, capsys: Any) -> None:
+    def stall(k: int, rig: Rig) -> None:
+        if k == 4:
+            time.sleep(0.3)  # the host hangs for six loop watchdog periods
+
+    rig = Rig(on_frame=stall)
+    assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
+    assert rig.moved()
+    assert_stopped(rig)
+    assert "watchdog" in assert_whole(tmp_path)["error"]
+    assert "WatchdogTripped" in error_line(capsys)
+
+
+def test_the_workspace_box_is_never_left(taught: Path, tmp_path: Path) -> None:
+    """The target (flange at z = 39 mm) is below a box floor at z = 0.32 m: the arm holds above it,
+    and the controller's own fence (the same box, at the TCP) is never reached."""
+    rig = Rig()
+    box = ("-0.6", "-0.6", "0.32", "0.6", "0.6", "0.75")
+    assert rig.servo(taught, tmp_path, "--max-time", "4", "--workspace", *box) == 1
+    assert rig.moved()
+    assert_stopped(rig)
+    s = assert_whole(tmp_path)
+    assert s["error"] is None and s["limits_hit"].get("workspace", 0) > 0
+    assert not any("C35" in e for _, e in rig.c.events)
+    fences = [w.values for w in rig.writes(Reg.SET_LIMIT_XYZ)]
+    assert fences[0] == (600, -600, 600, -600, 750, 320)  # the box, mm, as the controller's TCP boundary
+
+
+def test_a_joint_limit_is_approached_slowly_and_c23_never_raised(tmp_path: Path) -> None:
+    """A target 0.022 rad inside joint 3's limit: the arm stops 0.05 rad short; C23 is never raised."""
+    q_target = INITIAL_Q["pose1"].copy()
+    q_target[1], q_target[2] = -0.6, 0.17  # joint 3's upper limit is 0.192 rad
+    q_start = q_target.copy()
+    q_start[2] = -0.3
+    target = tmp_path / "target.npz"
+    assert cli("teach", "--arm", "sim", "--q", *map(repr, q_target.tolist()), "--out", target) == 0
+    rig = Rig(q=tuple(q_start))
+    out = tmp_path / "out"
+    assert rig.servo(target, out, "--max-time", "6") == 1
+    assert_stopped(rig)
+    s = assert_whole(out)
+    assert s["error"] is None and rig.c.error_code == 0, "the controller raised C23"
+    assert s["limits_hit"].get("joint_limit", 0) > 0
+    hi = rig.c.upper_limits[2]
+    assert hi - 0.1 < rig.q_later[2] <= hi - 0.05 + 2e-3  # slowed inside the margin, measured there
+
+
+def test_the_reduced_mode_during_a_run_and_after(taught: Path, tmp_path: Path) -> None:
+    seen: dict[str, Any] = {}
+
+    def look(k: int, rig: Rig) -> None:
+        if k == 3:
+            c = rig.c
+            seen.update(on=c.reduced_on, speed=c.reduced_tcp_speed, fence=c.fence_on)
+            seen["box"] = list(c.reduced_boundary)
+
+    rig = Rig(on_frame=look)
+    assert rig.servo(taught, tmp_path, "--max-time", "0.5", "--max-speed", "0.03") == 1
+    assert seen["on"] == 1 and seen["fence"] == 1
+    assert seen["speed"] == pytest.approx(30.0 * 1.25, rel=1e-6)  # 25 % above the host's flange limit
+    assert seen["box"] == [650, -650, 650, -650, 750, 0]
+    assert rig.c.reduced_on == 0 and rig.c.fence_on == 0  # restored
