@@ -5,7 +5,8 @@ a fake xArm whose controller integrates the commanded tool twist on a virtual
 clock (the loop's pacer), and checks three things:
 
 1. the arm ends stopped: the last velocity command is zero, or an emergency
-   stop was issued (and the last accepted command carried ``duration``);
+   stop was issued, or (a dead link: no stop can be sent) the run ended only
+   once the controller's ``duration`` had run out (every command carried it);
 2. the reported error names the real cause (stderr line and summary.json);
 3. nothing is half-written: summary.json parses, trajectories.npz (if any)
    loads, no temporary file is left in the output folder.
@@ -84,6 +85,14 @@ def cli(*argv: str | Path, hooks: Hooks | None = None) -> int:
     return int(args.func(args, hooks=hooks))
 
 
+@pytest.fixture(autouse=True)
+def state_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Where the backend keeps the controller's original settings: per test."""
+    path = tmp_path / "state"
+    monkeypatch.setenv("GEOSERVO_STATE_DIR", str(path))
+    return path
+
+
 @pytest.fixture(scope="module")
 def taught(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("teach") / "target.npz"
@@ -109,7 +118,7 @@ class Rig:
 
         self.hooks = Hooks(
             api_factory=factory,
-            xarm_sleep=lambda s: None,
+            xarm_sleep=self.pacer.advance,  # the settle pauses and report waits take virtual time
             on_frame=frame_hook,
             pacer=self.pacer,
             rs_module=rs,
@@ -135,11 +144,18 @@ def moved(api: FakeXArmAPI) -> bool:
     return any(any(v != 0.0 for v in s) for s in sent(api))
 
 
-def assert_stopped(api: FakeXArmAPI) -> None:
-    """The last velocity command is zero, or an emergency stop was issued."""
-    estopped = "emergency_stop" in api.names()
-    last_zero = bool(sent(api)) and sent(api)[-1] == ZERO
-    assert last_zero or estopped, "the arm was left without a stop"
+def assert_stopped(api: FakeXArmAPI, by_duration: bool = False) -> None:
+    """The last velocity command is zero, or an emergency stop was issued.
+
+    ``by_duration``: no stop could be sent (a dead link); the controller's own
+    auto-stop ran out before geoservo returned (the arm was at rest then).
+    """
+    if by_duration:
+        assert api.velocity_at(api.clock()) == ZERO, "geoservo returned while the arm still moved"
+    else:
+        estopped = "emergency_stop" in api.names()
+        last_zero = bool(sent(api)) and sent(api)[-1] == ZERO
+        assert last_zero or estopped, "the arm was left without a stop"
     # the controller also stops by itself: every command carried duration (0.5 s)
     assert all(c.kwargs["duration"] == pytest.approx(0.5) for c in api.velocity_calls())
     assert api.velocity_at(api.clock() + 0.5 + 1e-6) == ZERO and not api.connected
@@ -170,10 +186,12 @@ def test_link_dies_mid_run(taught: Path, tmp_path: Path, capsys: Any) -> None:
     assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
     api = rig.api
     assert moved(api)
-    assert_stopped(api)
-    assert "emergency_stop" in api.names()
+    # nothing can be sent on a closed link (the SDK's emergency_stop would only spin 3 s): duration stops it
+    assert_stopped(api, by_duration=True)
+    assert "emergency_stop" not in api.names()
     s = assert_whole(tmp_path)
     assert "link to the control box was lost" in s["error"]
+    assert "stops the arm by itself 0.50 s after the last velocity command" in s["error"]
     assert "link to the control box was lost" in error_line(capsys)
     assert s["runs"][0]["steps"] == 4
 
@@ -190,10 +208,14 @@ def test_a_call_that_blocks_2_s_is_a_dead_link(taught: Path, tmp_path: Path, cap
         rig.api.release_blocked()
     assert rc == 1
     api = rig.api
-    assert moved(api) and sent(api)[-1] == ZERO
-    assert_stopped(api)
+    assert moved(api)
+    # the stop would queue behind the hung read on the SDK's one command lock: nothing more is sent
+    hung = max(i for i, c in enumerate(api.calls) if c.name == "get_joint_states")
+    assert {c.name for c in api.calls[hung + 1 :]} <= READ_ONLY
+    assert_stopped(api, by_duration=True)
     s = assert_whole(tmp_path)
     assert "get_joint_states" in s["error"] and "no answer within 0.05 s" in s["error"]
+    assert "the controller stops the arm by itself 0.50 s after the last velocity command" in s["error"]
     assert "get_joint_states" in error_line(capsys)
 
 
@@ -214,6 +236,26 @@ def test_collision_mid_run_keeps_the_collision_as_the_cause(
     assert "vc_set_cartesian_velocity(zero)" not in s["error"]
     # the controller's settings are not rewritten after a fault
     assert api.names().count("set_reduced_mode") == 1
+
+
+def test_report_stream_lost_mid_run(taught: Path, tmp_path: Path, capsys: Any) -> None:
+    """The report socket dies (``reported: False``): blind to collisions, the run ends; the stop goes out."""
+    rig = Rig(on_frame=lambda k, r: r.api.lose_reports() if k == 3 else None)
+    assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
+    assert moved(rig.api) and sent(rig.api)[-1] == ZERO
+    assert_stopped(rig.api)
+    s = assert_whole(tmp_path)
+    assert "report stream lost" in s["error"] and "report stream lost" in error_line(capsys)
+    assert s["runs"][0]["steps"] == 4
+
+
+def test_someone_switches_to_teach_mode_mid_run(taught: Path, tmp_path: Path, capsys: Any) -> None:
+    rig = Rig(on_frame=lambda k, r: r.api.switch_mode(2) if k == 3 else None)
+    assert rig.servo(taught, tmp_path, "--max-time", "5") == 1
+    s = assert_whole(tmp_path)
+    assert "mode 2 (joint teaching mode)" in s["error"] and "mode 2" in error_line(capsys)
+    # whoever switched it has the arm: geoservo leaves the controller alone (no restore)
+    assert rig.api.names().count("set_reduced_mode") == 1 and rig.api.true_settings()["mode"] == 2
 
 
 def test_collision_reported_by_the_callback(taught: Path, tmp_path: Path) -> None:
@@ -425,7 +467,7 @@ def test_model_and_controller_disagree_is_refused(taught: Path, tmp_path: Path) 
 def test_dry_run_changes_no_state(taught: Path, tmp_path: Path) -> None:
     rig = Rig()
     ref = FakeXArmAPI()  # the state a fresh controller has
-    before = (list(ref.reduced), ref.tcp_offset, list(ref.tcp_load), ref.mode, ref.state)
+    before = (ref.true_settings(), ref.state)
     flags = (
         "--tcp-offset",
         "0",
@@ -443,8 +485,7 @@ def test_dry_run_changes_no_state(taught: Path, tmp_path: Path) -> None:
     api = rig.api
     assert set(api.names()) <= READ_ONLY, sorted(set(api.names()) - READ_ONLY)
     assert api.velocity_calls() == [] and "emergency_stop" not in api.names()
-    after = (list(api.reduced), api.tcp_offset, list(api.tcp_load), api.mode, api.state)
-    assert after == before
+    assert (api.true_settings(), api.state) == before
     s = assert_whole(tmp_path)
     assert s["dry_run"] and s["error"] is None
     assert s["dry_run_commands"] >= 45  # 100 Hz for 0.5 s, each with its verdict
@@ -474,7 +515,7 @@ def test_reduced_mode_written_and_restored_around_a_run(taught: Path, tmp_path: 
     np.testing.assert_allclose(during[4][1:12:2], hi - 0.025)
     assert rig2.api.reduced == before
     sens = [c.args[0] for c in rig2.api.calls if c.name == "set_collision_sensitivity"]
-    assert sens == [5, 3] and rig2.api.collision_sensitivity == 3  # set for the run, then restored
+    assert sens == [5, 3] and rig2.api.true_settings()["collision_sensitivity"] == 3  # set, then restored
     assert_stopped(rig2.api)
 
 

@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import logging
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from geoservo.camera_model import CameraIntrinsics
-from geoservo.hardware.errors import UnsafeCommandError, WatchdogTripped, XArmError
-from geoservo.hardware.guarded import GuardedArm
+from geoservo.hardware.errors import SafetyError, UnsafeCommandError, WatchdogTripped, XArmError
+from geoservo.hardware.guarded import GuardedArm, check_startup_pose
 from geoservo.hardware.interfaces import Arm, DepthFrame
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.hardware.xarm import XArmBackend, XArmConfig
+from geoservo.lie import SE3
 
-from .fakes import READ_ONLY, FakeXArmAPI, fake_factory
+from .fakes import READ_ONLY, FakeXArmAPI, VirtualClock, fake_factory
 
 ZERO = [0.0] * 6
 
@@ -27,11 +30,27 @@ class FakeClock:
         return self.t
 
 
+def xarm(
+    dry_run: bool = False, safety: SafetyConfig | None = None, **kwargs: object
+) -> tuple[XArmBackend, list[FakeXArmAPI]]:
+    """The backend on a fake whose clock (the 5 Hz reports) is the backend's, moved by its sleeps."""
+    sdk_clock = VirtualClock()
+    made, factory = fake_factory(clock=sdk_clock, **kwargs)
+    backend = XArmBackend(
+        XArmConfig(ip="192.168.1.185", dry_run=dry_run),
+        factory,
+        safety=safety,
+        clock=sdk_clock,
+        sleep=sdk_clock.advance,
+        settings_path=Path(tempfile.mkdtemp(prefix="geoservo-guarded-")) / "xarm.json",
+    )
+    return backend, made
+
+
 def make(
     dry_run: bool = False, clock: FakeClock | None = None, **kwargs: object
 ) -> tuple[GuardedArm, list[FakeXArmAPI]]:
-    made, factory = fake_factory(**kwargs)
-    backend = XArmBackend(XArmConfig(ip="192.168.1.185", dry_run=dry_run), factory, sleep=lambda s: None)
+    backend, made = xarm(dry_run, **kwargs)
     guard = GuardedArm(backend, SafetyConfig(), dry_run=dry_run, clock=clock or FakeClock())
     return guard, made
 
@@ -155,8 +174,7 @@ def test_dry_run_never_forwards_motion(caplog: pytest.LogCaptureFixture) -> None
 
 
 def test_joint_limit_with_jacobian() -> None:
-    made, factory = fake_factory()
-    backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
+    backend, made = xarm()
     cfg = SafetyConfig(linear_accel_limit=100.0, angular_accel_limit=100.0)
     J = 0.1 * np.eye(6)
     guard = GuardedArm(backend, cfg, jacobian=lambda q: J, clock=FakeClock())
@@ -170,8 +188,7 @@ def test_joint_limit_with_jacobian() -> None:
 
 
 def test_workspace_with_forward_kinematics() -> None:
-    made, factory = fake_factory()
-    backend = XArmBackend(XArmConfig(ip="1.2.3.4"), factory, sleep=lambda s: None)
+    backend, made = xarm()
     T = np.eye(4)
     T[:3, 3] = (0.0, 0.0, 0.7499)  # just under the ceiling of the box (z <= 0.75 m)
     cfg = SafetyConfig(linear_accel_limit=100.0)
@@ -187,15 +204,70 @@ def test_workspace_with_forward_kinematics() -> None:
 
 
 def test_failed_send_stops_and_raises() -> None:
-    guard, made = make(fail={"vc_set_cartesian_velocity": 3})
-    with pytest.raises(XArmError, match="code 3"), guard:
+    guard, made = make(fail={"vc_set_cartesian_velocity": 12})
+    with pytest.raises(XArmError, match="code 12"), guard:
         guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
     api = made[0]
     assert api.names()[-1] == "disconnect" and not api.connected
     assert "emergency_stop" in api.names(), "fell back to emergency_stop() when zero velocity failed"
+    assert guard.stop_failures, "the stop's own failure is kept beside the cause"
+
+
+def test_timed_out_send_says_how_the_arm_stops_and_sends_nothing_more() -> None:
+    """Code 3 (the SDK's reply timeout): a dead link; the stop is not queued behind it, no second error."""
+    guard, made = make(fail={"vc_set_cartesian_velocity": 3})
+    with pytest.raises(XArmError, match=r"code 3.*controller stops the arm by itself 0\.50 s") as info, guard:
+        guard.send_body_velocity(np.array([0.01, 0, 0, 0, 0, 0]))
+    assert "Hint:" in str(info.value)
+    api = made[0]
+    assert api.names().count("vc_set_cartesian_velocity") == 1 and "emergency_stop" not in api.names()
+    assert guard.stop_failures == []
 
 
 def test_torque_not_offered_by_velocity_arm() -> None:
     guard, _ = make()
     with guard, pytest.raises(NotImplementedError):
         guard.send_joint_torque(np.zeros(6))
+
+
+def test_workspace_guards_the_controllers_tcp_point() -> None:
+    """The controller checks its boundary at the TCP: with a 0.2 m tool the host checks that point too."""
+    safety = SafetyConfig(linear_accel_limit=100.0, tcp_offset=(0, 0, 0.2, 0, 0, 0))
+    backend, made = xarm(safety=safety)
+    T = np.eye(4)
+    T[:3, 3] = (0.0, 0.0, 0.5499)  # flange well inside; the TCP 0.2 m above it, just under the 0.75 m ceiling
+    clock = FakeClock()
+    guard = GuardedArm(backend, safety, forward_kinematics=lambda q: T, clock=clock)
+    with guard:
+        np.testing.assert_allclose(guard.points_flange, [[0, 0, 0], [0, 0, 0.2]])
+        guard.send_body_velocity(np.array([0, 0, 0.01, 0, 0, 0]))  # up: the TCP would cross the ceiling
+        clock.t += 0.01
+        guard.send_body_velocity(np.array([0, 0, -0.01, 0, 0, 0]))  # down: allowed
+    sent = _sent(made[0])
+    assert list(sent[0]) == ZERO and sent[1][2] == pytest.approx(-10.0)
+    assert guard.limits_hit["workspace"] == 1
+
+
+def test_startup_check_compares_the_orientation_too() -> None:
+    T = SE3.from_xyz_rpy([0.3, 0.1, 0.4], [3.0, 0.1, -0.5]).matrix
+    assert check_startup_pose(T, T, 0.005) == pytest.approx(0.0)
+    turned = T @ SE3.from_xyz_rpy([0, 0, 0], [0, 0, 0.1]).matrix  # a rotation-only TCP offset, same position
+    with pytest.raises(
+        SafetyError, match=r"TCP orientation is 5\.73 deg from the controller's.*roll, pitch, yaw"
+    ):
+        check_startup_pose(T, turned, 0.005)
+    assert check_startup_pose(T, turned, 0.005, tolerance_rad=0.2) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_startup_check_with_a_rotation_only_tcp_offset_read_after_the_first_report() -> None:
+    """The controller's tool frame turned 0.3 rad: read from the report, FK x T_flange_tcp agrees."""
+
+    def fk(q: np.ndarray) -> np.ndarray:
+        return SE3.from_xyz_rpy([0.3, 0.0, 0.3], [np.pi, 0.0, 0.0]).matrix
+
+    backend, _ = xarm(first_report_s=0.4, tcp_offset=[0, 0, 0, 0, 0, 0.3], forward_kinematics=fk)
+    with backend:
+        js = backend.read_joint_state()
+        check_startup_pose(fk(js.q) @ backend.T_flange_tcp, backend.tcp_pose(), 0.005)
+        with pytest.raises(SafetyError, match="orientation"):  # what reading it too early gave
+            check_startup_pose(fk(js.q), backend.tcp_pose(), 0.005)

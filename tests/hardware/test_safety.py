@@ -225,6 +225,30 @@ def test_workspace_guards_the_camera_too() -> None:
     np.testing.assert_array_equal(check_workspace(T2, spin, 0.5, box, cam), 0)
 
 
+def test_monitor_guards_a_tcp_point_under_rotation() -> None:
+    """A 0.2 m tool: a pure rotation that keeps the flange in place swings the TCP out of the box.
+
+    The controller checks its TCP boundary (the same box) at the TCP, so the
+    host guards that point too (``GuardedArm`` adds ``T_flange_tcp``'s origin).
+    """
+    box = WorkspaceBox(reach_center=None)  # y in [-0.65, 0.65]
+    cfg = SafetyConfig(linear_accel_limit=100.0, angular_accel_limit=100.0, workspace=box)
+    tcp = [0.0, 0.0, 0.2]
+    T = _pose((0.0, -0.64, 0.5))  # flange and TCP 1 cm inside the -y face
+    # about flange x at 0.2 rad/s: w x r = (0.2, 0, 0) x (0, 0, 0.2) = (0, -0.04, 0) m/s, 2 cm in 0.5 s
+    spin = np.array([0, 0, 0, 0.2, 0, 0])
+    assert box.contains(T[:3, 3] + tcp)
+    np.testing.assert_array_equal(check_workspace(T, spin, cfg.lookahead_s, box), spin)  # flange only
+    np.testing.assert_array_equal(check_workspace(T, spin, cfg.lookahead_s, box, [[0, 0, 0], tcp]), 0)
+    clock = FakeClock()
+    monitor = SafetyMonitor(cfg, clock, points_flange=[[0, 0, 0], tcp])
+    out = monitor.filter(spin, T_base_flange=T)
+    assert out.binding == "workspace" and np.all(out.xi == 0)
+    clock.t += 0.01
+    back = monitor.filter(-spin, T_base_flange=T)  # swinging the TCP back inside is allowed
+    np.testing.assert_allclose(back.xi, -spin)
+
+
 def test_joint_limit_scale_ramps_to_zero_before_the_limit() -> None:
     cfg = SafetyConfig(joint_margin=0.05, joint_slow_zone=0.25)
     lo, hi = -np.ones(6), np.ones(6)

@@ -63,7 +63,10 @@ class GuardedArm(Device):
             workspace box.
         clock: monotonic clock of the watchdogs, s.
         points_flange: (k, 3) points in the flange frame that must stay in the
-            workspace, m (default the flange origin; live adds the camera).
+            workspace, m (default the flange origin; live adds the camera). On
+            connect the arm's TCP point is added when it has a TCP offset
+            (``arm.T_flange_tcp``, the xArm backend's): the controller checks
+            its TCP boundary (the same box) there.
         joint_limits: ``(lower, upper)`` joint limits, rad: enables the
             joint-limit slow-down (with ``jacobian``).
     """
@@ -89,6 +92,7 @@ class GuardedArm(Device):
         self._fk = forward_kinematics
         self._clock = clock
         self._points = points_flange
+        self._tcp_point: FloatArray | None = None
         self._joint_limits = joint_limits
         self.monitor = self._new_monitor()
         self.drives: frozenset[str] = frozenset(arm.drives)
@@ -105,16 +109,39 @@ class GuardedArm(Device):
         self.last_reason = ""
         self._last_reason = ""
 
+    @property
+    def points_flange(self) -> FloatArray:
+        """(k, 3) the points the workspace check guards, flange frame, m (the TCP point once connected)."""
+        pts = np.zeros((1, 3)) if self._points is None else np.asarray(self._points, float).reshape(-1, 3)
+        if self._tcp_point is not None:
+            pts = np.vstack([pts, self._tcp_point])
+        return pts
+
     def _new_monitor(self) -> SafetyMonitor:
         return SafetyMonitor(
-            self.config, self._clock, points_flange=self._points, joint_limits=self._joint_limits
+            self.config, self._clock, points_flange=self.points_flange, joint_limits=self._joint_limits
         )
+
+    def _read_tcp_point(self) -> None:
+        """The arm's TCP point (``T_flange_tcp``), guarded too: the controller's fence is checked there."""
+        T = getattr(self.arm, "T_flange_tcp", None)
+        self._tcp_point = None
+        if T is None:
+            return
+        r = np.asarray(T, dtype=np.float64)[:3, 3]
+        if r.shape == (3,) and np.all(np.isfinite(r)) and float(np.linalg.norm(r)) > 1e-9:
+            self._tcp_point = r.copy()
+            self.log.info(
+                "workspace: guarding the TCP point %s m too (the controller checks its boundary at the TCP)",
+                np.round(r, 4).tolist(),
+            )
 
     # -- connection ------------------------------------------------------------
 
     def connect(self) -> None:
         """Connect the wrapped arm and reset the safety state."""
         self.arm.connect()
+        self._read_tcp_point()
         self.monitor = self._new_monitor()
         c = self.config
         self.log.info(
@@ -352,7 +379,6 @@ class DecimatedArm(Device):
     def disconnect(self) -> None:
         self.arm.disconnect()
 
-
     def read_joint_state(self) -> JointState:
         """The arm's state when a controller period is due, else the predicted one."""
         now = self._clock()
@@ -389,14 +415,33 @@ class DecimatedArm(Device):
         self.arm.stop()
 
 
+#: Largest angle (rad) between the model's TCP orientation and the controller's at the startup check.
+STARTUP_TOLERANCE_RAD = 0.02
+
+
+def rotation_gap(T_a: ArrayLike, T_b: ArrayLike) -> float:
+    """The angle (rad) of the rotation between the orientations of two (4, 4) poses."""
+    Ra = np.asarray(T_a, dtype=np.float64)[:3, :3]
+    Rb = np.asarray(T_b, dtype=np.float64)[:3, :3]
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
 def check_startup_pose(
-    T_base_tcp_model: ArrayLike, T_base_tcp_controller: ArrayLike, tolerance_m: float
+    T_base_tcp_model: ArrayLike,
+    T_base_tcp_controller: ArrayLike,
+    tolerance_m: float,
+    tolerance_rad: float = STARTUP_TOLERANCE_RAD,
 ) -> float:
-    """Compare the model's TCP pose with the controller's; return the position gap, m.
+    """Compare the model's TCP pose with the controller's (position, orientation); return the position gap, m.
+
+    The orientation counts: a TCP offset that only rotates the tool leaves
+    the positions equal, and a wrong one sends every twist in a wrong frame.
 
     Raises:
-        SafetyError: the positions differ by more than ``tolerance_m`` (the
-            model, the TCP offset or the joint zero does not match the arm).
+        SafetyError: the positions differ by more than ``tolerance_m`` or the
+            orientations by more than ``tolerance_rad`` (the model, the TCP
+            offset or the joint zero does not match the arm).
     """
     a = np.asarray(T_base_tcp_model, dtype=np.float64)
     b = np.asarray(T_base_tcp_controller, dtype=np.float64)
@@ -406,6 +451,13 @@ def check_startup_pose(
             f"startup check: the model's forward kinematics puts the TCP {1e3 * gap:.1f} mm from where "
             f"the controller reports it (get_position), limit {1e3 * tolerance_m:.1f} mm "
             "(safety.fk_tolerance_m); check the TCP offset (safety.tcp_offset) and the arm model"
+        )
+    angle = rotation_gap(a, b)
+    if not angle <= tolerance_rad:
+        raise SafetyError(
+            f"startup check: the model's TCP orientation is {np.degrees(angle):.2f} deg from the "
+            f"controller's (get_position), limit {np.degrees(tolerance_rad):.2f} deg; check the TCP "
+            "offset's roll, pitch, yaw (safety.tcp_offset, or the controller's own) and the arm model"
         )
     return gap
 
@@ -438,4 +490,12 @@ class GuardedCamera(CameraWrapper):
         return frame
 
 
-__all__ = ["DecimatedArm", "GuardedArm", "GuardedCamera", "UnsafeCommandError", "check_startup_pose"]
+__all__ = [
+    "STARTUP_TOLERANCE_RAD",
+    "DecimatedArm",
+    "GuardedArm",
+    "GuardedCamera",
+    "UnsafeCommandError",
+    "check_startup_pose",
+    "rotation_gap",
+]

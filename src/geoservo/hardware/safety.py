@@ -16,9 +16,10 @@ The order :meth:`SafetyMonitor.filter` applies them in, and why:
    by at most ``accel * dt`` (m/s^2, rad/s^2 times the time since the previous
    command, at most one command period). Both end points satisfy the (convex)
    limits of steps 2-3, so every point between them does too.
-5. :func:`check_workspace`: zero any motion that would take the flange origin
-   or the camera out of the workspace within the look-ahead time (the
-   command ``duration``: a command can last that long if the host dies).
+5. :func:`check_workspace`: zero any motion that would take the flange origin,
+   the camera or the controller's TCP point out of the workspace within the
+   look-ahead time (the command ``duration``: a command can last that long if
+   the host dies).
 """
 
 from __future__ import annotations
@@ -109,7 +110,9 @@ class SafetyConfig:
             this many command periods.
         command_duration_s: the controller stops the arm by itself when no new
             velocity command arrives within this time (the SDK's ``duration``), s.
-        workspace: where the flange origin and the camera must stay.
+        workspace: where the flange origin and the camera must stay (and, with a
+            TCP offset, the controller's TCP point, where the xArm checks this
+            box as its reduced-mode TCP boundary).
         workspace_lookahead_s: the workspace check extrapolates the motion this
             far ahead, s; ``None``: ``command_duration_s`` (a command can last that long).
         depth_timeout_ms: largest age of the latest new depth frame, ms.
@@ -136,7 +139,10 @@ class SafetyConfig:
         payload_com: payload centre of mass in the flange frame, m (with ``payload_kg``).
         fk_tolerance_m: refuse to start when the model's forward kinematics and
             the controller's reported TCP position differ by more than this, m.
-        call_timeout_s: an SDK call that takes longer is treated as a dead link, s.
+        call_timeout_s: a loop call to the arm's SDK (velocity command, joint
+            read) or a stop that takes longer is treated as a dead link, s. The
+            xArm's connect and restore calls wait as long as the SDK itself waits
+            inside them instead (:data:`geoservo.hardware.xarm_codes.CALL_BUDGETS`).
     """
 
     joint_speed_limit: float = pi / 20
