@@ -95,6 +95,11 @@ class ControllerSettings:
             ``[controller]``, and ``[transport]``); used in the modes that have one.
         integral: the integral action (``Ki``, ``[controller.integral]``).
         classical: the classical baselines' settings (``[controller.classical]``).
+        frame_latency_s: (s) ``frame_latency``: from a depth frame's time stamp to its
+            arrival at the image term (the camera's own delay); simulated runs charge it.
+        image_compute_s: (s) ``image_compute``: how long one image solve takes in simulated
+            time; ``None`` (``"measured"``, the default): its measured wall time, so the
+            robot waits for the OT in simulation as on hardware.
     """
 
     mode: Mode = "pose"
@@ -106,6 +111,8 @@ class ControllerSettings:
     image: ImageServoSettings = field(default_factory=ImageServoSettings)
     integral: IntegralSettings = field(default_factory=IntegralSettings)
     classical: ClassicalSettings = field(default_factory=ClassicalSettings)
+    frame_latency_s: float = 0.0
+    image_compute_s: float | None = None
 
     @property
     def servo_rate(self) -> float:
@@ -282,7 +289,7 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
     _check_keys(
         t,
         {"mode", "drive", "Kp", "KR", "Kd", "Ki", "integral", "servo_rate_hz", "camera_rate_hz", "limits"}
-        | {"classical"}
+        | {"classical", "frame_latency", "image_compute"}
         | set(_IMAGE_KEYS),
         "controller",
     )
@@ -317,6 +324,15 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
     servo = t.get("servo_rate_hz")
+    latency = _number(t.get("frame_latency", 0.0), w + "frame_latency", positive=False)
+    compute = t.get("image_compute", "measured")
+    if compute != "measured":
+        compute = _number(compute, w + "image_compute", positive=False)
+    if latency < 0 or (compute != "measured" and compute < 0):
+        raise ScenarioError(
+            "controller.frame_latency and controller.image_compute must be >= 0 s "
+            "(image_compute may also be \"measured\")"
+        )
     return ControllerSettings(
         mode=mode,
         drive=drive,
@@ -327,6 +343,8 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
         image=image_servo,
         integral=_integral(t, gains),
         classical=_classical(_table(t, "classical", w)),
+        frame_latency_s=latency,
+        image_compute_s=None if compute == "measured" else float(compute),
     )
 
 
