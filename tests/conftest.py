@@ -21,6 +21,13 @@ INITIAL_Q = {
 }
 
 
+@pytest.fixture(autouse=True)
+def _xarm_state_dir(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The xArm backend keeps the user's original controller settings in a state file: tests
+    write theirs to a temporary folder, never to ``~/.local/state/geoservo``."""
+    monkeypatch.setenv("GEOSERVO_STATE_DIR", str(tmp_path_factory.mktemp("state")))
+
+
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
     if not REFERENCE.is_dir():

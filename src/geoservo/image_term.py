@@ -120,6 +120,37 @@ class ImageFrameInfo:
     ran: bool = False
 
 
+@dataclass(frozen=True)
+class FrameJob:
+    """One depth frame to solve, with what the solve needs from the estimate at that frame.
+
+    Attributes:
+        depth_m: (H, W) depth, m (0: no reading).
+        intrinsics: the camera's.
+        T_base_flange: the flange pose when the frame was taken.
+        prior: the camera motion the last estimate predicts (current -> target), or ``None``.
+        potentials: the previous solve's dual potentials (warm start), or ``None``.
+        refinements: the co-visible re-solves to run (``None``: the settings').
+    """
+
+    depth_m: FloatArray
+    intrinsics: CameraIntrinsics
+    T_base_flange: SE3
+    prior: SE3 | None
+    potentials: tuple[FloatArray, FloatArray] | None
+    refinements: int | None
+
+
+@dataclass(frozen=True)
+class FrameSolution:
+    """The OT solve of a :class:`FrameJob`: its image error (``None``: the feature was not in
+    the region of interest) and its wall time, ms."""
+
+    job: FrameJob
+    error: ImageError | None
+    ms: float
+
+
 class ImageTerm:
     """Holds the image-derived target estimate between frames (its only state).
 
@@ -175,34 +206,56 @@ class ImageTerm:
     def on_frame(
         self, depth_m: FloatArray, intrinsics: CameraIntrinsics, T_base_flange: SE3
     ) -> ImageFrameInfo:
-        """Update the target estimate from a depth frame (camera rate)."""
-        if self.settings.ot_update == "init" and self._solved:
+        """Update the target estimate from a depth frame, at once (:meth:`job`, :meth:`solve`,
+        :meth:`apply` in one call; :mod:`geoservo.image_worker` runs the solve elsewhere)."""
+        job = self.job(depth_m, intrinsics, T_base_flange)
+        if job is None:
             return ImageFrameInfo(accepted=self.estimate is not None)
-        t0 = time.perf_counter()
+        return self.apply(self.solve(job))
+
+    def job(self, depth_m: FloatArray, intrinsics: CameraIntrinsics, T_base_flange: SE3) -> FrameJob | None:
+        """What one solve needs, taken now (the prior and the warm start of the current estimate);
+        ``None`` when there is nothing to solve (``ot_update = "init"`` after its estimate)."""
+        if self.settings.ot_update == "init" and self._solved:
+            return None
         T_base_cam = T_base_flange @ self.T_flange_cam
         # the prior of the estimate: the last accepted estimate, else (hybrid) the taught pose
         target_cam = self._target_cam
         if target_cam is None and self.taught is not None:
             target_cam = self.taught @ self.T_flange_cam
         prior = None if target_cam is None else target_cam.inverse() @ T_base_cam
+        # "init" keeps its one accepted estimate: make it a full (cold-count) estimate
+        full = self.settings.image.refinements if self.settings.ot_update == "init" else None
+        return FrameJob(depth_m, intrinsics, T_base_flange, prior, self._potentials, full)
+
+    def solve(self, job: FrameJob) -> FrameSolution:
+        """The OT solve of ``job`` (the costly part): pure, safe to run on another thread."""
+        t0 = time.perf_counter()
         try:
-            # "init" keeps its one accepted estimate: make it a full (cold-count) estimate
-            full = self.settings.image.refinements if self.settings.ot_update == "init" else None
-            err = estimate_image_error(
-                depth_m, intrinsics, self.target, self.settings.image, init=self._potentials,
-                prior=prior, refinements=full,
+            err: ImageError | None = estimate_image_error(
+                job.depth_m, job.intrinsics, self.target, self.settings.image, init=job.potentials,
+                prior=job.prior, refinements=job.refinements,
             )  # fmt: skip
         except EmptyMeasureError as exc:
             # the feature is not (yet) in the region of interest: no estimate this frame
             log.debug("image term skipped a frame: %s", exc)
+            err = None
+        return FrameSolution(job, err, 1e3 * (time.perf_counter() - t0))
+
+    def apply(self, solution: FrameSolution) -> ImageFrameInfo:
+        """Take a solve's result into the estimate (cheap; on the control thread).
+
+        The estimate is placed in the base frame from the flange pose *at the frame*
+        (``solution.job.T_base_flange``), so a result that arrives later is carried
+        forward by the arm's own motion in between.
+        """
+        err, ms = solution.error, solution.ms
+        if err is None:
             return ImageFrameInfo(
-                ot_ms=1e3 * (time.perf_counter() - t0),
-                image_error=float("nan"),
-                converged=False,
-                accepted=False,
-                ran=True,
+                ot_ms=ms, image_error=float("nan"), converged=False, accepted=False, ran=True
             )
-        ms = 1e3 * (time.perf_counter() - t0)
+        T_base_flange = solution.job.T_base_flange
+        T_base_cam = T_base_flange @ self.T_flange_cam
         self.last_error = err
         F = err.F
         finite = bool(np.all(np.isfinite(F.matrix)))

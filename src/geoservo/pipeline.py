@@ -52,6 +52,7 @@ from geoservo.hardware.guarded import DecimatedArm, GuardedArm, GuardedCamera, c
 from geoservo.hardware.interfaces import Arm, DepthCamera
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.hardware.xarm import XArmConfig
+from geoservo.image_worker import Estimator, FrameReader, ScheduledEstimator, ThreadedEstimator
 from geoservo.lie import SE3
 from geoservo.results import summary, write_summary, write_trajectories
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
@@ -527,6 +528,38 @@ class RunOutcome:
         )
 
 
+@contextmanager
+def image_workers(
+    controller: Controller, session: Session, camera: DepthCamera, image_term: ImageTerm | None
+) -> Iterator[tuple[Estimator | None, FrameReader | None]]:
+    """Where the camera is read and the image term solved, off the servo step.
+
+    A real arm in real time: the camera on a :class:`~geoservo.image_worker.FrameReader`
+    thread and the solves on a :class:`~geoservo.image_worker.ThreadedEstimator` thread. The
+    simulator (and a real-arm test on a virtual clock): the
+    camera rendered at each frame time and the solves charged in simulated time
+    (:class:`~geoservo.image_worker.ScheduledEstimator`, ``[controller] frame_latency`` and
+    ``image_compute``).
+    """
+    c = controller.scenario.controller
+    estimator: Estimator | None = None
+    reader: FrameReader | None = None
+    # threads only when time is real: a test's virtual clock advances with the loop alone
+    if session.real and isinstance(session.pacer, RealTimePacer):
+        reader = FrameReader(camera, 1.0 / controller.loop.camera_rate_hz, session.clock).start()
+        if image_term is not None:
+            estimator = ThreadedEstimator(image_term)
+    elif image_term is not None:
+        estimator = ScheduledEstimator(image_term, c.frame_latency_s, c.image_compute_s)
+    try:
+        yield estimator, reader
+    finally:
+        if reader is not None:
+            reader.close()
+        if estimator is not None:
+            estimator.close()
+
+
 def startup_check(backend: Any, fk: Callable[[FloatArray], FloatArray], safety: SafetyConfig) -> float:
     """Refuse when the model's TCP (FK x the TCP offset) and ``get_position`` disagree."""
     js = backend.read_joint_state()
@@ -599,19 +632,22 @@ def _one_run(
             image_term = controller.image_term(teaching)
             if observer is not None:
                 observer.watch(image_term)
-            outcome.run = run_servo(
-                name,
-                loop_arm,
-                camera,
-                session.pacer,
-                model,
-                teaching.T_base_flange,
-                controller.law,
-                controller.loop,
-                on_frame=frame_cb,
-                image_term=image_term,
-                frame_law=classical,
-            )
+            with image_workers(controller, session, camera, image_term) as (estimator, reader):
+                outcome.run = run_servo(
+                    name,
+                    loop_arm,
+                    camera,
+                    session.pacer,
+                    model,
+                    teaching.T_base_flange,
+                    controller.law,
+                    controller.loop,
+                    on_frame=frame_cb,
+                    image_term=image_term,
+                    frame_law=classical,
+                    estimator=estimator,
+                    reader=reader,
+                )
     except KeyboardInterrupt as exc:
         outcome.interrupted = True
         outcome.signal = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"

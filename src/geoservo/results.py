@@ -56,6 +56,8 @@ def run_summary(run: RunLog) -> dict[str, Any]:
         out["ot_iterations_median"] = float(np.median(np.asarray(run.rows["ot_iterations"])))
     if "classical_error" in run.rows:  # the baselines (geoservo.baselines): the law's own error
         out["final_classical_error"] = run.last("classical_error")
+    if run.image:
+        out["image"] = dict(run.image)
     return out
 
 

@@ -14,6 +14,7 @@ their tolerances (Algorithm 1), or at ``max_time``.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +27,8 @@ from geoservo.control.passivity import shaped_potential
 from geoservo.control.servo_law import Command, LawState, ServoLaw
 from geoservo.dynamics.port_hamiltonian import hamiltonian
 from geoservo.hardware.interfaces import Arm, DepthCamera, DepthFrame
+from geoservo.image_term import ImageFrameInfo
+from geoservo.image_worker import Estimator, EstimatorStats, FrameReader, ScheduledEstimator
 from geoservo.lie import SE3
 from geoservo.metrics import PoseDistance, pose_distance
 from geoservo.robot.model import ArmModel, ArmTerms, compute_terms, potential_energy
@@ -125,6 +128,8 @@ class RunLog:
     converged: bool = False
     steps: int = 0
     saturated_steps: int = 0
+    #: what the image estimator did (:func:`image_stats`); empty without an image term
+    image: dict[str, float | int | bool] = field(default_factory=dict)
 
     def append(self, **values: FloatArray | float) -> None:
         for k, v in values.items():
@@ -158,6 +163,22 @@ class FrameLaw(Protocol):
         ...
 
 
+def image_stats(stats: EstimatorStats) -> dict[str, float | int | bool]:
+    """The ``image`` entry of a run's summary: solves, frames replaced while a solve ran, the
+    latency from a frame to the use of its result (ms), and whether any solve ran on the
+    control thread (this one)."""
+    lat = 1e3 * np.asarray(stats.latency_s or [np.nan], dtype=float)
+    return {
+        "frames": stats.submitted,
+        "solves": stats.solved,
+        "replaced": stats.replaced,
+        "latency_ms_median": float(np.median(lat)),
+        "latency_ms_p95": float(np.percentile(lat, 95)),
+        "latency_ms_max": float(np.max(lat)),
+        "on_control_thread": threading.get_ident() in (stats.threads or set()),
+    }
+
+
 def _send(arm: Arm, cmd: Command) -> None:
     if cmd.drive == "torque":
         arm.send_joint_torque(cmd.tau)
@@ -182,6 +203,8 @@ def run_servo(
     on_frame: Callable[[int, RunLog], None] | None = None,
     image_term: ImageTerm | None = None,
     frame_law: FrameLaw | None = None,
+    estimator: Estimator | None = None,
+    reader: FrameReader | None = None,
 ) -> RunLog:
     """Servo the arm to ``target`` (Algorithm 1); returns the recorded trajectory.
 
@@ -198,6 +221,13 @@ def run_servo(
     wrenches zero, ``H_d`` NaN) plus ``frame_law.rows()``, and the stop rule is pose mode's,
     unless the law servoes to its own image estimate (PBVS on ``F``: ``frame_law.remaining``
     not None), which then stops like the image modes.
+
+    The image term's solves go through ``estimator`` (:mod:`geoservo.image_worker`): the
+    step hands each frame over and applies whatever result is ready, never waiting for a
+    solve. The default, a :class:`~geoservo.image_worker.ScheduledEstimator` with no latency
+    and no compute time, applies each result in the step of its frame (a free OT). With a
+    ``reader`` (a real arm) the camera is read on the reader's thread and a camera step is
+    one in which a new frame has arrived.
 
     The arm must already be connected. On any exception the arm is stopped
     before the exception propagates.
@@ -216,21 +246,40 @@ def run_servo(
     snapshots = set(stop.snapshot_steps)
     last_frame: DepthFrame | None = None
     injected = 0.0  # energy injected by target updates since the previous row (J)
+    if image_term is not None and estimator is None:
+        estimator = ScheduledEstimator(image_term)
+    latest_info: ImageFrameInfo | None = None  # the last result applied
     try:
         while True:
             now = pacer.now()
-            on_camera = now >= next_frame - 1e-9
             wall0 = time.perf_counter()
-            if on_camera:
-                last_frame = camera.read_depth()
+            if reader is not None:
+                fresh = reader.take()
+                on_camera = fresh is not None
+                if fresh is not None:
+                    last_frame = fresh
+            else:
+                on_camera = now >= next_frame - 1e-9
+                if on_camera:
+                    last_frame = camera.read_depth()
             wall_read = time.perf_counter()
             js = arm.read_joint_state()
             terms = compute_terms(model, data, js.q, js.qd, coriolis=law.uses_integral)
             info = None
             u_dc = None
             if image_term is not None:
+                assert estimator is not None
                 if on_camera and last_frame is not None:
-                    info = image_term.on_frame(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                    job = image_term.job(last_frame.depth, last_frame.intrinsics, terms.T_base_flange)
+                    if job is not None:
+                        estimator.submit(job, now)
+                    else:  # "init" has its estimate: nothing more to solve
+                        latest_info = ImageFrameInfo(accepted=image_term.estimate is not None)
+                applied = estimator.poll(now)
+                if applied is not None:
+                    latest_info = applied
+                if on_camera:
+                    info = latest_info if latest_info is not None else ImageFrameInfo()
                 injected += image_term.advance(terms.T_base_flange, dt, law.gains)
                 u_dc = image_term.wrench(terms, law.gains)
             if frame_law is not None:
@@ -281,8 +330,10 @@ def run_servo(
                     if remaining is not None:
                         run.append(remaining_position=remaining[0], remaining_rotation=remaining[1])
                 if image_term is not None:
-                    assert info is not None
+                    assert info is not None and estimator is not None
                     remaining = image_term.remaining(terms.T_base_flange)
+                    latency = estimator.stats.latency_s
+                    run.append(image_latency_ms=1e3 * latency[-1] if latency else np.nan)
                     run.append(
                         u_DC=cmd.u_DC,
                         ot_ms=info.ot_ms,
@@ -302,7 +353,7 @@ def run_servo(
                 if on_frame is not None:
                     on_frame(frame_index, run)
                 frame_index += 1
-                next_frame += frame_period
+                next_frame += frame_period if reader is None else 0.0
                 if image_term is None and remaining is None and stop.converged(dist):
                     run.converged = True
                     break
@@ -321,6 +372,9 @@ def run_servo(
     except BaseException:
         arm.stop()
         raise
+    finally:
+        if estimator is not None:
+            run.image = image_stats(estimator.stats)
     arm.stop()
     if last_frame is not None and (not run.depth_step or run.depth_step[-1] != frame_index - 1):
         run.depth.append(last_frame.depth.astype(np.float32))

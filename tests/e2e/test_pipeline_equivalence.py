@@ -26,6 +26,14 @@ TIMING = ("loop_ms", "read_ms", "compute_ms", "ot_ms")
 PAPER = Path(__file__).resolve().parents[2] / "src" / "geoservo" / "scenarios" / "paper.toml"
 NOISE = "\n[camera]\nnoise_sigma_at_1m = 0.002\ndropout = 0.02\n[run]\nmax_time = 1.0\n"
 LIMITS = "\n[safety]\nlinear_speed_limit = 0.02\nangular_speed_limit = 1.0\n"
+#: the solve's cost in simulated time, fixed (by default it is the measured wall time, which
+#: differs from run to run): 8 ms, and a frame latency of 10 ms
+FIXED_COMPUTE = "[controller]\nframe_latency = 0.01\nimage_compute = 0.008\n"
+
+
+def paper_text() -> str:
+    """The paper's scenario with a fixed image compute time (repeatable runs)."""
+    return PAPER.read_text().replace("[controller]\n", FIXED_COMPUTE, 1)
 
 
 def _both_doors(tmp_path: Path, scenario_text: str, mode: str, drive: str) -> tuple[Path, Path]:
@@ -66,7 +74,7 @@ def _assert_same_trajectories(ran: Path, served: Path) -> dict[str, np.ndarray]:
     ],
 )
 def test_run_and_servo_give_the_same_run_with_noise(tmp_path: Path, mode: str, drive: str) -> None:
-    ran, served = _both_doors(tmp_path, PAPER.read_text() + NOISE, mode, drive)
+    ran, served = _both_doors(tmp_path, paper_text() + NOISE, mode, drive)
     traj = _assert_same_trajectories(ran, served)
     err = traj["pose1_position_error"]
     assert err[-1] < err[0]  # it servoed (towards the target)
@@ -79,7 +87,7 @@ def test_run_and_servo_give_the_same_run_with_noise(tmp_path: Path, mode: str, d
 
 
 def test_safety_limits_bind_the_same_through_both_doors(tmp_path: Path) -> None:
-    ran, served = _both_doors(tmp_path, PAPER.read_text() + NOISE + LIMITS, "pose", "velocity")
+    ran, served = _both_doors(tmp_path, paper_text() + NOISE + LIMITS, "pose", "velocity")
     traj = _assert_same_trajectories(ran, served)
     a = json.loads((ran / "summary.json").read_text())
     b = json.loads((served / "summary.json").read_text())
@@ -94,7 +102,7 @@ def test_safety_limits_bind_the_same_through_both_doors(tmp_path: Path) -> None:
 def test_servo_keeps_the_scenario_mode_unless_told(tmp_path: Path) -> None:
     """``servo --scenario disturbance`` runs the scenario's hybrid mode (it once ran pose mode)."""
     scenario = tmp_path / "s.toml"
-    scenario.write_text(PAPER.read_text().replace('mode = "pose"', 'mode = "hybrid"') + NOISE)
+    scenario.write_text(paper_text().replace('mode = "pose"', 'mode = "hybrid"') + NOISE)
     assert load_scenario(scenario).controller.mode == "hybrid"
     target = tmp_path / "t.npz"
     assert main(["teach", "--scenario", str(scenario), "--out", str(target)]) == 0
