@@ -229,7 +229,9 @@ def test_recording_is_off_the_control_path_and_the_bench_pairs_its_frames(tmp_pa
 
     timing = ("loop_ms", "read_ms", "compute_ms", "ot_ms")
     scenario = load_scenario("disturbance").with_initial(["pose2"])
-    short = dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, max_time=0.4))
+    fixed = dataclasses.replace(scenario.controller, image_compute_s=0.008)  # repeatable solves
+    run = dataclasses.replace(scenario.run, max_time=0.4)
+    short = dataclasses.replace(scenario, run=run, controller=fixed)
     plain, _ = run_recorded(short, None)
     recorded, recorder = run_recorded(short, tmp_path / "r.rrd")
     assert recorder is not None and recorder.dropped == 0
