@@ -53,7 +53,16 @@ def test_minimal_scenario_gets_defaults(tmp_path: Path) -> None:
         ("[arm]\nport_offset = -3\n", "arm.port_offset"),
         ("[arm]\nport_offset = 1.5\n", "arm.port_offset"),
         ("[arm]\nip = 192\n", "arm.ip"),
-        ("[arm]\nmodel = 'ur5'\n", "arm: unknown key 'model'"),
+        ("[arm]\nmodel = 'ur5'\n", "arm.model: expected one of 'xarm6', 'fr3' or the path of a URDF"),
+        ("[arm]\nmodel = 'nope.urdf'\n", "arm.model: file"),
+        ("[arm]\nmjcf = 'nope.xml'\n", "arm.mjcf: file"),
+        ("[arm]\nflange = 'link9'\n", "arm.flange"),
+        ("[arm]\njoint_names = ['a', 'b']\n", "arm.joint_names"),
+        ("[arm]\ngravity_by_arm = 1\n", "arm.gravity_by_arm"),
+        ("[arm]\ncolour = 'red'\n", "arm: unknown key 'colour'"),
+        ("[controller]\nnullspace_damping = -1\n", "controller.nullspace_damping"),
+        ("[controller]\nnullspace_stiffness = [1, 2]\n", "controller.nullspace_stiffness"),
+        ("[controller]\nposture = [0, 0]\n", "controller.posture: expected 6 values"),
     ],
 )
 def test_bad_keys_and_values_name_the_field(extra: str, field: str) -> None:

@@ -120,6 +120,8 @@ def build_law(scenario: Scenario, model: ArmModel) -> ServoLaw:
         limits=c.limits,
         pose_term=c.traits.pose_term,
         integral=c.integral,
+        gravity_by_arm=model.gravity_by_arm,
+        nullspace=c.nullspace,
     )
 
 

@@ -9,8 +9,13 @@ Minimal file::
     q = [1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290]
 
 Sections and keys (defaults in :class:`Scenario` and the settings classes):
-``name``, ``seed``; ``[target] q``; ``[[initial]] name, q``;
-``[controller] mode, drive, Kp, KR, Kd, Ki, servo_rate_hz, camera_rate_hz`` and
+``name``, ``seed``; ``[arm] model, urdf, mjcf, flange, joint_names, gravity_by_arm, ip,
+port_offset`` (which arm: ``model = "xarm6"`` (default), ``"fr3"`` or ``"PATH.urdf"``,
+:mod:`geoservo.robot.description`; joint vectors below have one entry per joint of it);
+``[target] q``; ``[[initial]] name, q``;
+``[controller] mode, drive, Kp, KR, Kd, Ki, servo_rate_hz, camera_rate_hz,
+nullspace_damping, nullspace_stiffness, posture`` (the last three: the null-space term on a
+redundant arm, :mod:`geoservo.control.nullspace`) and
 ``[controller.limits] joint_speed, linear_speed, angular_speed``;
 ``[controller.classical] gain, interaction, corners, pose, dense_stride, dense_smoothing_px,
 dense_max_jump`` (modes pbvs, ibvs, dense_depth);
@@ -57,11 +62,13 @@ from geoservo.control.modes import (
     ModeTraits,
     check_choice,
 )
+from geoservo.control.nullspace import NullSpaceSettings
 from geoservo.control.servo_law import SpeedLimits
 from geoservo.errors import ScenarioError
 from geoservo.hardware.safety import SafetyConfig, safety_config
 from geoservo.image_term import ImageServoSettings
 from geoservo.lie import SE3
+from geoservo.robot.description import XARM6, ArmDescription, ArmDescriptionError, arm_description
 from geoservo.robot.model import ArmParameters
 from geoservo.servo import RunSettings
 from geoservo.sim.noise import SensorNoise
@@ -100,6 +107,8 @@ class ControllerSettings:
         image_compute_s: (s) ``image_compute``: how long one image solve takes in simulated
             time; ``None`` (``"measured"``, the default): its measured wall time, so the
             robot waits for the OT in simulation as on hardware.
+        nullspace: the null-space term on a redundant arm (``nullspace_damping``,
+            ``nullspace_stiffness``, ``posture``; the posture defaults to ``[target] q``).
     """
 
     mode: Mode = "pose"
@@ -113,6 +122,7 @@ class ControllerSettings:
     classical: ClassicalSettings = field(default_factory=ClassicalSettings)
     frame_latency_s: float = 0.0
     image_compute_s: float | None = None
+    nullspace: NullSpaceSettings = field(default_factory=NullSpaceSettings)
 
     @property
     def servo_rate(self) -> float:
@@ -128,16 +138,22 @@ class ControllerSettings:
 
 @dataclass(frozen=True)
 class ArmConnection:
-    """``[arm]``: how the real arm is reached (``--ip`` and ``--port-offset`` override them).
+    """``[arm]``: which arm, and how the real one is reached (``--ip`` and ``--port-offset``
+    override them).
+
+    The arm's description itself (URDF, MJCF, flange, joints, ``gravity_by_arm``) is
+    :attr:`Scenario.arm_description` (kept in ``Scenario.model.arm`` and ``Scenario.plant.arm``).
 
     Attributes:
-        ip: the xArm control box address (``None``: give ``--ip``).
+        ip: the control box address (``None``: give ``--ip``).
         port_offset: the controller's ports shifted by this much (``geoservo xarm-emulator
             --port-offset K``); 0 for a real arm.
+        model: ``[arm] model`` as given: ``"xarm6"``, ``"fr3"`` or the URDF's path.
     """
 
     ip: str | None = None
     port_offset: int = 0
+    model: str = "xarm6"
 
 
 @dataclass(frozen=True)
@@ -145,7 +161,7 @@ class Scenario:
     """A complete run description.
 
     Attributes:
-        target_q: (6,) taught joint angles, rad (``[target] q``).
+        target_q: (n,) taught joint angles, rad (``[target] q``; n the arm's joints).
         initial: the initial poses (``[[initial]]``).
         name: the run's name in the outputs.
         seed: seeds the simulated sensor noise (a fresh generator per run).
@@ -158,7 +174,7 @@ class Scenario:
         noise: ``[camera] noise_sigma_at_1m, dropout``: the simulated camera's noise.
         safety: ``[safety]``; ``None`` when the file has no such table (the real arm then
             uses the defaults, the simulated arm runs unguarded).
-        arm: ``[arm]``: how the real arm is reached.
+        arm: ``[arm]``: which arm and how the real one is reached.
         source: the file it was read from.
     """
 
@@ -180,6 +196,11 @@ class Scenario:
     def __post_init__(self) -> None:
         if not isinstance(self.noise, SensorNoise):  # a plain (sigma_at_1m, dropout) pair
             object.__setattr__(self, "noise", SensorNoise(*self.noise))
+
+    @property
+    def arm_description(self) -> ArmDescription:
+        """The arm: its URDF, MJCF, flange, joints and ``gravity_by_arm`` (``[arm]``)."""
+        return self.model.arm
 
     def with_initial(self, names: list[str]) -> Scenario:
         """The same scenario restricted to the named initial poses."""
@@ -283,13 +304,45 @@ def _choice(t: Mapping[str, Any], key: str, choices: tuple[str, ...], default: s
         raise ScenarioError(str(exc)) from exc
 
 
-def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> ControllerSettings:
+_NULLSPACE_KEYS = {"nullspace_damping", "nullspace_stiffness", "posture"}
+
+
+def _nullspace(t: Mapping[str, Any], n: int, target_q: tuple[float, ...]) -> NullSpaceSettings:
+    """``[controller] nullspace_damping, nullspace_stiffness, posture`` for an arm of ``n`` joints."""
+    d = NullSpaceSettings()
+    kwargs: dict[str, Any] = {}
+    for key, name in (("nullspace_damping", "damping"), ("nullspace_stiffness", "stiffness")):
+        if key in t:
+            v = t[key]
+            if isinstance(v, int | float) and not isinstance(v, bool):
+                kwargs[name] = _number(v, f"controller.{key}", positive=False)
+                if kwargs[name] < 0:
+                    raise ScenarioError(f"controller.{key}: expected a number >= 0, got {v!r}")
+            else:
+                kwargs[name] = _floats(v, f"controller.{key}", n)
+    posture = _floats(t["posture"], "controller.posture", n) if "posture" in t else target_q
+    try:
+        settings = NullSpaceSettings(
+            damping=kwargs.get("damping", d.damping),
+            stiffness=kwargs.get("stiffness", d.stiffness),
+            posture=posture,
+        )
+        settings.check(n)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+    return settings
+
+
+def _controller(
+    t: Mapping[str, Any], transport: Mapping[str, Any], n: int = 6, target_q: tuple[float, ...] | None = None
+) -> ControllerSettings:
     w = "controller."
     d = ControllerSettings()
     _check_keys(
         t,
         {"mode", "drive", "Kp", "KR", "Kd", "Ki", "integral", "servo_rate_hz", "camera_rate_hz", "limits"}
         | {"classical", "frame_latency", "image_compute"}
+        | _NULLSPACE_KEYS
         | set(_IMAGE_KEYS),
         "controller",
     )
@@ -343,6 +396,7 @@ def _controller(t: Mapping[str, Any], transport: Mapping[str, Any]) -> Controlle
         image=image_servo,
         integral=_integral(t, gains),
         classical=_classical(_table(t, "classical", w)),
+        nullspace=_nullspace(t, n, target_q) if target_q is not None else NullSpaceSettings(),
         frame_latency_s=latency,
         image_compute_s=None if compute == "measured" else float(compute),
     )
@@ -521,20 +575,20 @@ def _camera(t: Mapping[str, Any]) -> CameraMount:
     return CameraMount(**mount)
 
 
-def _plant(t: Mapping[str, Any]) -> PlantSettings:
+def _plant(t: Mapping[str, Any], arm: ArmDescription = XARM6) -> PlantSettings:
     _check_keys(
         t,
         {"timestep", "integrator", "armature", "joint_damping", "frictionloss", "joint_limits", "payload"},
         "plant",
     )
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"arm": arm}
     if "timestep" in t:
         kwargs["timestep"] = _number(t["timestep"], "plant.timestep")
     if "integrator" in t:
         kwargs["integrator"] = str(t["integrator"])
     for k in ("armature", "joint_damping", "frictionloss"):
         if k in t:
-            kwargs[k] = _floats(t[k], f"plant.{k}", 6)
+            kwargs[k] = _floats(t[k], f"plant.{k}", arm.nq)
     if "payload" in t:
         pl = t["payload"]
         if not isinstance(pl, Mapping):
@@ -554,11 +608,11 @@ def _plant(t: Mapping[str, Any]) -> PlantSettings:
         raise ScenarioError(str(exc)) from exc
 
 
-def _model(t: Mapping[str, Any]) -> ArmParameters:
+def _model(t: Mapping[str, Any], arm: ArmDescription = XARM6) -> ArmParameters:
     _check_keys(t, {"armature", "mass_scale"}, "model")
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"arm": arm}
     if "armature" in t:
-        kwargs["armature"] = _floats(t["armature"], "model.armature", 6)
+        kwargs["armature"] = _floats(t["armature"], "model.armature", arm.nq)
     if "mass_scale" in t:
         kwargs["mass_scale"] = _number(t["mass_scale"], "model.mass_scale")
     try:
@@ -598,11 +652,14 @@ def image_settings(transport: Mapping[str, Any]) -> ImageTermSettings:
 def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     """Validate a parsed TOML document into a :class:`Scenario` (clear errors by field)."""
     _check_keys(data, _TOP, "scenario")
+    folder = Path(source).parent if not source.startswith("<") else Path.cwd()
+    connection, arm = _arm(_table(data, "arm", ""), folder)
+    n = arm.nq
     target = _table(data, "target", "")
     if "q" not in target:
-        raise ScenarioError("target.q: missing; give the 6 target joint angles (rad)")
+        raise ScenarioError(f"target.q: missing; give the {n} target joint angles (rad) of arm {arm.name!r}")
     _check_keys(target, {"q"}, "target")
-    target_q = _floats(target["q"], "target.q", 6)
+    target_q = _floats(target["q"], "target.q", n)
     initial_raw = data.get("initial")
     if not isinstance(initial_raw, list) or not initial_raw:
         raise ScenarioError("initial: missing; add at least one [[initial]] table with name and q")
@@ -616,8 +673,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         if not isinstance(name, str) or not name.isidentifier():
             raise ScenarioError(f"{where}.name: expected a simple name (letters, digits, _)")
         if "q" not in item:
-            raise ScenarioError(f"{where}.q: missing; give 6 joint angles (rad)")
-        initial.append(InitialPose(name, _floats(item["q"], f"{where}.q", 6)))
+            raise ScenarioError(f"{where}.q: missing; give {n} joint angles (rad)")
+        initial.append(InitialPose(name, _floats(item["q"], f"{where}.q", n)))
     names = [p.name for p in initial]
     if len(set(names)) != len(names):
         raise ScenarioError("initial: pose names must be unique")
@@ -625,35 +682,88 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
     if not isinstance(seed, int):
         raise ScenarioError("seed: expected an integer")
     camera = _camera(_table(data, "camera", ""))
-    folder = Path(source).parent if not source.startswith("<") else Path.cwd()
     return Scenario(
         target_q=target_q,
         initial=tuple(initial),
         name=str(data.get("name", Path(source).stem)),
         seed=seed,
-        controller=_controller(_table(data, "controller", ""), _table(data, "transport", "")),
+        controller=_controller(_table(data, "controller", ""), _table(data, "transport", ""), n, target_q),
         run=_run(_table(data, "run", "")),
         scene=_scene(_table(data, "scene", ""), camera, folder),
         camera=camera,
-        plant=_plant(_table(data, "plant", "")),
-        model=_model(_table(data, "model", "")),
+        plant=_plant(_table(data, "plant", ""), arm),
+        model=_model(_table(data, "model", ""), arm),
         noise=_noise(_table(data, "camera", "")),
         safety=_safety(_table(data, "safety", "") if "safety" in data else None),
-        arm=_arm(_table(data, "arm", "")),
+        arm=connection,
         source=source,
     )
 
 
-def _arm(t: Mapping[str, Any]) -> ArmConnection:
-    """``[arm]``: ``ip`` (a string), ``port_offset`` (an integer 0..30000)."""
-    _check_keys(t, {"ip", "port_offset"}, "arm")
+_ARM_KEYS = {"ip", "port_offset", "model", "urdf", "mjcf", "flange", "joint_names", "gravity_by_arm"}
+
+
+def _path(value: Any, where: str, folder: Path, suffix: str) -> Path:
+    """A file path from the scenario (relative: against the scenario's folder); must exist."""
+    if not isinstance(value, str) or not value:
+        raise ScenarioError(f"{where}: expected the path of a {suffix} file, got {value!r}")
+    path = Path(value).expanduser()
+    if not path.is_absolute():
+        path = folder / path
+    if not path.is_file():
+        raise ScenarioError(
+            f"{where}: file {path} not found (a relative path resolves against the scenario's "
+            f"folder {folder})"
+        )
+    return path
+
+
+def _arm(t: Mapping[str, Any], folder: Path | None = None) -> tuple[ArmConnection, ArmDescription]:
+    """``[arm]``: ``ip`` (a string), ``port_offset`` (an integer 0..30000), and which arm:
+    ``model`` (``"xarm6"``, ``"fr3"`` or ``"PATH.urdf"``), ``urdf``, ``mjcf``, ``flange``,
+    ``joint_names``, ``gravity_by_arm``."""
+    folder = folder if folder is not None else Path.cwd()
+    _check_keys(t, _ARM_KEYS, "arm")
     ip = t.get("ip")
     if ip is not None and (not isinstance(ip, str) or not ip):
         raise ScenarioError("arm.ip: expected the control box address as a string, e.g. '192.168.1.185'")
     k = t.get("port_offset", 0)
     if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k <= 30000:
         raise ScenarioError(f"arm.port_offset: expected an integer in 0..30000 (0 for a real arm), got {k!r}")
-    return ArmConnection(ip=ip, port_offset=k)
+    model = t.get("model", "xarm6")
+    if not isinstance(model, str) or not model:
+        raise ScenarioError(
+            f"arm.model: expected \"xarm6\", \"fr3\" or the path of a URDF file, got {model!r}"
+        )
+    if model.endswith(".urdf"):
+        model = str(_path(model, "arm.model", folder, "URDF"))
+    urdf = _path(t["urdf"], "arm.urdf", folder, "URDF") if "urdf" in t else None
+    mjcf = _path(t["mjcf"], "arm.mjcf", folder, "MJCF (.xml)") if "mjcf" in t else None
+    flange = t.get("flange")
+    if flange is not None and (not isinstance(flange, str) or not flange):
+        raise ScenarioError(f"arm.flange: expected the name of the link the camera is on, got {flange!r}")
+    names = t.get("joint_names")
+    if names is not None and (
+        not isinstance(names, list) or not names or not all(isinstance(x, str) and x for x in names)
+    ):
+        raise ScenarioError(f"arm.joint_names: expected a list of joint names, in order, got {names!r}")
+    gravity = t.get("gravity_by_arm")
+    if gravity is not None and not isinstance(gravity, bool):
+        raise ScenarioError("arm.gravity_by_arm: expected true (the arm compensates gravity itself) or false")
+    try:
+        desc = arm_description(
+            model, urdf=urdf, mjcf=mjcf, flange=flange, joint_names=names, gravity_by_arm=gravity
+        )
+        if desc != XARM6:  # a file or an override: check that the model builds, here
+            from geoservo.robot.model import ArmModel
+
+            ArmModel.build(ArmParameters(arm=desc))
+    except ArmDescriptionError as exc:
+        raise ScenarioError(str(exc)) from exc
+    except ValueError as exc:
+        msg = str(exc)
+        raise ScenarioError(msg if msg.startswith("arm") else f"arm: {msg}") from exc
+    return ArmConnection(ip=ip, port_offset=k, model=str(t.get("model", "xarm6"))), desc
 
 
 def _safety(t: Mapping[str, Any] | None) -> SafetyConfig | None:

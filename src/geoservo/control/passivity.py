@@ -16,6 +16,12 @@ applied as the joint torque ``tau = J_b^T u``. The gravity wrench is applied
 exactly in joint space (``J_b^T J_b^-T G = G``), so near a singularity only
 the shaped and damping terms pass through the damped inverse.
 Theorem 1: along the closed loop ``dH_d/dt = -xi^T K_d xi <= 0``.
+
+An arm that compensates gravity itself (``gravity=False``: a Franka, the description's
+``gravity_by_arm``) gets ``tau = J_b^T (u_ES + u_DI)`` with ``u_ES = -p^x xi - e``: the
+same closed loop, gravity cancelled once, by the arm. On a redundant arm (n > 6) the
+null-space term of :mod:`geoservo.control.nullspace` is added by the servo law; ``H_d``
+here is then ``1/2 qd^T M qd + V``, the task-space ``H_d`` plus the null-space kinetic energy.
 """
 
 from __future__ import annotations
@@ -53,11 +59,18 @@ def desired_energy(terms: ArmTerms, target: SE3, gains: Gains) -> float:
     return terms.kinetic_energy + shaped_potential(terms.T_base_flange, target, gains)
 
 
-def energy_shaping(terms: ArmTerms, target: SE3, gains: Gains) -> tuple[FloatArray, FloatArray]:
-    """``u_ES`` without and with its gravity part: ``(-p^x xi - e, J_b^-T G - p^x xi - e)``."""
+def energy_shaping(
+    terms: ArmTerms, target: SE3, gains: Gains, gravity: bool = True
+) -> tuple[FloatArray, FloatArray]:
+    """``u_ES`` without and with its gravity part: ``(-p^x xi - e, J_b^-T G - p^x xi - e)``.
+
+    ``gravity=False`` (the arm compensates gravity itself): the second is the first.
+    """
     shaped = -gyroscopic_matrix(terms.momentum) @ terms.xi - geometric_error(
         terms.T_base_flange, target, gains
     )
+    if not gravity:
+        return shaped, shaped.copy()
     return shaped, terms.J_b_inv.T @ terms.gravity + shaped
 
 
@@ -72,8 +85,9 @@ class PoseControl:
 
     Attributes:
         u: (6,) total body wrench ``u_ES + u_DI`` (+ ``u_DC`` when added).
-        u_ES, u_DI: (6,) the two parts (``u_ES`` includes the gravity wrench).
-        tau: (6,) joint torque ``G + J_b^T (u - J_b^-T G)``.
+        u_ES, u_DI: (6,) the two parts (``u_ES`` includes the gravity wrench, unless the arm
+            compensates gravity itself).
+        tau: (n,) joint torque ``G + J_b^T (u - J_b^-T G)`` (``J_b^T u`` without gravity).
         H_d: desired energy (J).
         error: (6,) geometric error ``e(g, g*)``.
     """
@@ -87,15 +101,23 @@ class PoseControl:
 
 
 def pose_control(
-    terms: ArmTerms, target: SE3, gains: Gains, extra_wrench: FloatArray | None = None
+    terms: ArmTerms,
+    target: SE3,
+    gains: Gains,
+    extra_wrench: FloatArray | None = None,
+    gravity: bool = True,
 ) -> PoseControl:
-    """``u = u_ES + u_DI (+ extra)``, ``tau = J_b^T u`` (gravity applied exactly in joint space)."""
-    shaped, u_es = energy_shaping(terms, target, gains)
+    """``u = u_ES + u_DI (+ extra)``, ``tau = J_b^T u`` (gravity applied exactly in joint space).
+
+    ``gravity=False``: the arm compensates gravity itself; ``tau = J_b^T (u_ES + u_DI (+ extra))``
+    with no gravity in ``u_ES``.
+    """
+    shaped, u_es = energy_shaping(terms, target, gains, gravity)
     u_di = damping_injection(terms.xi, gains)
     body = shaped + u_di
     if extra_wrench is not None:
         body = body + extra_wrench
-    tau = terms.gravity + terms.J_b.T @ body
+    tau = terms.gravity + terms.J_b.T @ body if gravity else terms.J_b.T @ body
     return PoseControl(
         u=u_es + u_di + (0.0 if extra_wrench is None else extra_wrench),
         u_ES=u_es,

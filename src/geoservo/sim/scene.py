@@ -1,9 +1,19 @@
-"""Build the MuJoCo plant: the shipped xArm6 URDF + actuators + camera + square-hole scene.
+"""Build the MuJoCo plant: the arm (URDF or MJCF) + actuators + camera + square-hole scene.
 
-The plant is loaded from the same URDF as the controller's pinocchio model
-(``geoservo/assets/xarm6.urdf``) through ``mujoco.MjSpec``; joint armature,
-damping, torque actuators, the eye-in-hand camera and the feature are added
-here. The feature (a plate with a square through-hole and a backing wall
+The arm comes from its description (:mod:`geoservo.robot.description`, ``PlantSettings.arm``):
+by default the same URDF as the controller's pinocchio model (the shipped
+``geoservo/assets/xarm6.urdf``) through ``mujoco.MjSpec``; an arm with an MJCF (the FR3:
+MuJoCo Menagerie's ``fr3.xml`` from ``franky-sim``) is loaded from it, its own actuators,
+tendons, equality constraints, contact exclusions and keyframes removed, and the bodies the
+description drops (the FR3's hand) taken off. Joint armature, damping, friction, torque
+actuators on the description's joints, the eye-in-hand camera on the flange body (added,
+massless, at the URDF's flange placement when the MJCF has none) and the feature are added
+here. An arm that compensates gravity itself (``gravity_by_arm``, a Franka) gets MuJoCo's
+gravity compensation on its links (``body.gravcomp = 1``: the plant applies ``G(q)`` of its
+own model as a passive force, outside the actuators), as the real arm does; a payload the
+controller does not know is not compensated.
+
+The feature (a plate with a square through-hole and a backing wall
 behind it) is one mocap body, so it can be placed in front of the taught
 target view and displaced after teaching without recompiling.
 
@@ -13,19 +23,24 @@ plate (away from a camera that faces it), ``x``/``y`` along the plate edges.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from geoservo.camera_model import CameraIntrinsics, in_view
 from geoservo.lie import SE3
-from geoservo.robot.model import DEFAULT_ARMATURE, default_urdf_path
+from geoservo.robot.description import XARM6, ArmDescription
 from geoservo.sim.twin import DepthScene, add_twin, view_fraction
+
+log = logging.getLogger(__name__)
 
 _FALSE = mujoco.mjtLimited.mjLIMITED_FALSE
 FEATURE_BODY = "feature"
 CAMERA_NAME = "eye_in_hand"
+#: The xArm6's flange body (the default arm's); another arm's is ``PlantSettings.arm.plant_flange``.
 FLANGE_BODY = "link6"
 #: A twin counts as in view when at least this fraction of its vertices is.
 TWIN_MIN_IN_VIEW = 0.5
@@ -39,30 +54,42 @@ R_OPTICAL_MUJOCO = np.diag([1.0, -1.0, -1.0])
 class PlantSettings:
     """Physics of the simulated arm.
 
+    ``n`` is the arm's number of joints (``arm.nq``); the per-joint tuples default per arm
+    and are resolved on construction (always tuples of ``n`` afterwards).
+
     Attributes:
         timestep: physics step (s), at most 2 ms.
         integrator: MuJoCo integrator name: "RK4", "implicitfast", "Euler".
-        armature: (6,) reflected rotor inertia, kg m^2 (same default as the controller model).
-        joint_damping: (6,) viscous joint friction, N m s / rad.
-        joint_limits: enforce the URDF joint limits.
+        armature: (n,) reflected rotor inertia, kg m^2 (``None``: the arm description's, the
+            same default as the controller model).
+        joint_damping: (n,) viscous joint friction, N m s / rad (``None``: zeros).
+        joint_limits: enforce the model's joint limits.
         gravity: enable gravity (-9.81 m/s^2 along base z).
-        frictionloss: (6,) Coulomb (dry) joint friction, N m (MuJoCo ``frictionloss``).
+        frictionloss: (n,) Coulomb (dry) joint friction, N m (MuJoCo ``frictionloss``;
+            ``None``: zeros).
         payload_mass: (kg) a point-like load rigidly fixed to the flange, which the
             controller's model does not know; 0: none.
         payload_com: (3,) its centre of mass in the flange frame (m).
+        arm: the arm description the plant is built from (default the shipped xArm6).
     """
 
     timestep: float = 0.001
     integrator: str = "RK4"
-    armature: tuple[float, ...] = DEFAULT_ARMATURE
-    joint_damping: tuple[float, ...] = (0.0,) * 6
+    armature: tuple[float, ...] | None = None
+    joint_damping: tuple[float, ...] | None = None
     joint_limits: bool = True
     gravity: bool = True
-    frictionloss: tuple[float, ...] = (0.0,) * 6
+    frictionloss: tuple[float, ...] | None = None
     payload_mass: float = 0.0
     payload_com: tuple[float, ...] = (0.0, 0.0, 0.0)
+    arm: ArmDescription = XARM6
 
     def __post_init__(self) -> None:
+        n = self.arm.nq
+        defaults = {"armature": self.arm.armature, "joint_damping": (0.0,) * n, "frictionloss": (0.0,) * n}
+        for name, default in defaults.items():
+            value = getattr(self, name)
+            object.__setattr__(self, name, tuple(default if value is None else value))
         if not 0 < self.timestep <= 0.002:
             raise ValueError(f"plant.timestep must be in (0, 0.002] s, got {self.timestep}")
         if self.integrator not in _INTEGRATORS:
@@ -71,8 +98,11 @@ class PlantSettings:
             )
         for name in ("armature", "joint_damping", "frictionloss"):
             v = getattr(self, name)
-            if len(v) != 6 or any(x < 0 for x in v):
-                raise ValueError(f"plant.{name} must be 6 non-negative values, got {v}")
+            if len(v) != n or any(not x >= 0 for x in v):
+                raise ValueError(
+                    f"plant.{name} must be {n} non-negative values (one per joint of arm "
+                    f"{self.arm.name!r}), got {v}"
+                )
         if not (np.isfinite(self.payload_mass) and self.payload_mass >= 0):
             raise ValueError(f"plant.payload.mass must be >= 0 kg, got {self.payload_mass}")
         if len(self.payload_com) != 3 or not np.all(np.isfinite(self.payload_com)):
@@ -216,7 +246,7 @@ def _add_feature(spec: mujoco.MjSpec, scene: SceneSettings) -> None:
 def _add_payload(spec: mujoco.MjSpec, plant: PlantSettings) -> None:
     """A small solid sphere (2 cm radius) of ``payload_mass`` welded to the flange at ``payload_com``."""
     inertia = 0.4 * plant.payload_mass * 0.02**2
-    body = spec.body(FLANGE_BODY).add_body(name="payload")
+    body = spec.body(plant.arm.plant_flange).add_body(name="payload")
     # the inertial frame, not pos: a body given only pos gets its mass misplaced (MuJoCo 4.1, measured)
     body.ipos = list(plant.payload_com)
     body.iquat = [1.0, 0.0, 0.0, 0.0]
@@ -225,16 +255,100 @@ def _add_payload(spec: mujoco.MjSpec, plant: PlantSettings) -> None:
     body.explicitinertial = True
 
 
+def _load_arm(arm: ArmDescription) -> mujoco.MjSpec:
+    """The arm's MuJoCo spec: its URDF through ``MjSpec``, or its MJCF cleaned for geoservo.
+
+    From an MJCF, its actuators, tendons, equality constraints, contact exclusions, sensors
+    and keyframes are removed (geoservo adds its own torque motors; a keyframe would not
+    fit the reduced joint set), and ``arm.sim_drop_bodies`` are taken off with their subtree.
+
+    Raises:
+        ValueError: a body to drop that the MJCF does not have.
+    """
+    if arm.mjcf is None:
+        return mujoco.MjSpec.from_file(str(arm.urdf))
+    spec = mujoco.MjSpec.from_file(str(arm.mjcf))
+    if arm.mesh_dir is not None:
+        spec.meshdir = str(Path(arm.mesh_dir).resolve())
+    for group in (spec.actuators, spec.tendons, spec.equalities, spec.excludes, spec.sensors, spec.keys):
+        for element in list(group):
+            spec.delete(element)
+    for name in arm.sim_drop_bodies:
+        body = spec.body(name)
+        if body is None:
+            raise ValueError(f"arm: {arm.mjcf} has no body {name!r} to drop")
+        spec.delete(body)
+    return spec
+
+
+def _arm_joints(spec: mujoco.MjSpec, arm: ArmDescription) -> list[mujoco.MjsJoint]:
+    """The spec's joints of the arm, in the description's order; any other joint is removed
+    (its body welded to its parent at the joint's zero, as pinocchio locks it).
+
+    Raises:
+        ValueError: a joint of the description missing, or the joints out of order.
+    """
+    wanted = list(arm.plant_joint_names)
+    where = arm.mjcf if arm.mjcf is not None else arm.urdf
+    have = [j.name for j in spec.joints]
+    missing = [n for n in wanted if n not in have]
+    if missing:
+        raise ValueError(
+            f"arm.joint_names: the simulator's model {where} has no joint {missing[0]!r}; its joints: "
+            f"{', '.join(have)}"
+        )
+    for joint in list(spec.joints):
+        if joint.name not in wanted:
+            log.info("%s: joint %r is not one of the arm's; welded at its zero", where, joint.name)
+            spec.delete(joint)
+    joints = list(spec.joints)
+    if [j.name for j in joints] != wanted:
+        raise ValueError(
+            f"arm.joint_names: give the joints in the simulator model's order: "
+            f"{', '.join(j.name for j in joints)}"
+        )
+    return joints
+
+
+def _flange_body(spec: mujoco.MjSpec, arm: ArmDescription, joints: list[mujoco.MjsJoint]) -> mujoco.MjsBody:
+    """The flange body; added (massless) where the URDF puts the flange frame when missing
+    (an MJCF without that body, or a fixed URDF link MuJoCo fused into its parent)."""
+    body = spec.body(arm.plant_flange)
+    if body is not None:
+        return body
+    import pinocchio as pin
+
+    from geoservo.robot.model import _arm_joints_model
+
+    pm = _arm_joints_model(Path(arm.urdf), arm)
+    if not pm.existFrame(arm.flange):
+        raise ValueError(f"arm.flange: {arm.urdf} has no frame named {arm.flange!r}")
+    frame = pm.frames[pm.getFrameId(arm.flange)]
+    parent_joint = int(frame.parentJoint)  # 1-based: joint k moves body of joints[k - 1]
+    placement: pin.SE3 = frame.placement
+    holder = joints[parent_joint - 1].parent
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(placement.rotation, dtype=np.float64).reshape(-1))
+    return holder.add_body(
+        name=arm.plant_flange, pos=np.asarray(placement.translation).tolist(), quat=quat.tolist()
+    )
+
+
 def build_plant(
     plant: PlantSettings | None = None,
     camera: CameraMount | None = None,
     scene: SceneSettings | None = None,
 ) -> mujoco.MjModel:
-    """Compile the MuJoCo model of the arm, its camera and the feature."""
+    """Compile the MuJoCo model of the arm (``plant.arm``), its camera and the feature.
+
+    Raises:
+        ValueError: the arm's simulator model lacks a joint or body of its description.
+    """
     plant = plant or PlantSettings()
     camera = camera or CameraMount()
     scene = scene or SceneSettings()
-    spec = mujoco.MjSpec.from_file(str(default_urdf_path()))
+    arm = plant.arm
+    spec = _load_arm(arm)
     spec.compiler.discardvisual = False  # our geoms are visual-only (no contacts)
     spec.option.timestep = plant.timestep
     spec.option.integrator = _INTEGRATORS[plant.integrator]
@@ -249,7 +363,9 @@ def build_plant(
     for geom in spec.geoms:
         geom.contype = 0
         geom.conaffinity = 0
-    for i, joint in enumerate(spec.joints):
+    joints = _arm_joints(spec, arm)
+    assert plant.armature is not None and plant.joint_damping is not None and plant.frictionloss is not None
+    for i, joint in enumerate(joints):
         joint.armature = plant.armature[i]
         joint.damping = [plant.joint_damping[i], 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
         joint.frictionloss = plant.frictionloss[i]
@@ -258,18 +374,23 @@ def build_plant(
             if plant.joint_limits
             else mujoco.mjtLimited.mjLIMITED_FALSE
         )
-    effort = _effort_limits()
-    for i, joint in enumerate(spec.joints):
+    if arm.gravity_by_arm:
+        for body in spec.bodies:
+            if body.name != "world":
+                body.gravcomp = 1.0  # passive force G(q) of the plant's own model, as the arm does
+    effort = _effort_limits(arm)
+    for i, joint in enumerate(joints):
         act = spec.add_actuator(name=f"motor{i + 1}", target=joint.name)
         act.trntype = mujoco.mjtTrn.mjTRN_JOINT
         act.gainprm[0] = 1.0
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.ctrlrange = [-effort[i], effort[i]]
+    flange = _flange_body(spec, arm, joints)
     T = camera.T_flange_cam
     R_mj = T.rotation @ R_OPTICAL_MUJOCO
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, R_mj.reshape(-1))
-    spec.body(FLANGE_BODY).add_camera(
+    flange.add_camera(
         name=CAMERA_NAME,
         pos=T.translation.tolist(),
         quat=quat.tolist(),
@@ -282,16 +403,17 @@ def build_plant(
     return spec.compile()
 
 
-def _effort_limits() -> np.ndarray:
+def _effort_limits(arm: ArmDescription = XARM6) -> np.ndarray:
+    """(n,) the URDF's effort limits of the arm's joints (N m), in order (inf where none)."""
     import xml.etree.ElementTree as ET
 
-    root = ET.parse(default_urdf_path()).getroot()
-    out = []
+    root = ET.parse(arm.urdf).getroot()
+    by_name = {}
     for j in root.findall("joint"):
         lim = j.find("limit")
-        if j.get("type") == "revolute" and lim is not None:
-            out.append(float(lim.get("effort", "inf")))
-    return np.array(out)
+        if j.get("type") in ("revolute", "continuous", "prismatic") and lim is not None:
+            by_name[j.get("name", "")] = float(lim.get("effort", "inf"))
+    return np.array([by_name.get(n, np.inf) for n in arm.joint_names])
 
 
 def feature_in_view(
@@ -314,6 +436,7 @@ def feature_in_view(
 __all__ = [
     "CAMERA_NAME",
     "FEATURE_BODY",
+    "FLANGE_BODY",
     "CameraMount",
     "PlantSettings",
     "SceneSettings",

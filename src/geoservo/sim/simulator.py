@@ -7,8 +7,13 @@ so the servo loop is the same code for the simulator and the real arm.
 
 Velocity drive: like the xArm's Cartesian velocity mode, the simulated arm
 tracks a commanded flange body twist with its own joint-level servo, run at
-every physics step: ``qd_des = J_b^+ xi_cmd``, ``tau = bias(q, qd) + M(q) k_v
-(qd_des - qd)`` (MuJoCo's own model, standing in for the arm's firmware).
+every physics step: ``qd_des = J_b^+ xi_cmd`` (the damped inverse; for a redundant
+arm the minimum-norm pseudo-inverse, so the servo also damps the self-motion),
+``tau = bias(q, qd) + M(q) k_v (qd_des - qd)`` (MuJoCo's own model, standing in for
+the arm's firmware; the bias less the gravity the plant already compensates on an arm
+with ``gravity_by_arm``).
+
+Joint vectors are (n,), ``n`` the arm's number of joints (``plant.arm``).
 """
 
 from __future__ import annotations
@@ -29,7 +34,6 @@ from geoservo.robot.model import damped_inverse
 from geoservo.sim.scene import (
     CAMERA_NAME,
     FEATURE_BODY,
-    FLANGE_BODY,
     CameraMount,
     PlantSettings,
     SceneSettings,
@@ -40,7 +44,7 @@ log = logging.getLogger(__name__)
 
 
 class Simulator:
-    """MuJoCo world: xArm6 plant, eye-in-hand camera, square-hole feature.
+    """MuJoCo world: the arm's plant (``plant.arm``), eye-in-hand camera, square-hole feature.
 
     Args:
         plant, camera, scene: settings (defaults: the reference scenario's).
@@ -60,21 +64,29 @@ class Simulator:
         self.model = build_plant(self.plant, self.camera, self.scene)
         self.data = mujoco.MjData(self.model)
         self.velocity_gain = velocity_gain
-        self._flange_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FLANGE_BODY)
+        self._flange_id = mujoco.mj_name2id(
+            self.model, mujoco.mjtObj.mjOBJ_BODY, self.plant.arm.plant_flange
+        )
         self._mocap_id = int(
             self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FEATURE_BODY)]
         )
         self._renderer: mujoco.Renderer | None = None
         self._velocity_cmd: FloatArray | None = None
         self._frame_index = 0
-        self._M = np.zeros((6, 6))
-        self._J = np.zeros((6, 6))
-        self._jacp = np.zeros((3, 6))
-        self._jacr = np.zeros((3, 6))
+        n = int(self.model.nv)
+        self._M = np.zeros((n, n))
+        self._J = np.zeros((6, n))
+        self._jacp = np.zeros((3, n))
+        self._jacr = np.zeros((3, n))
         #: (time, qpos) after each step, kept for ``camera.latency_ms`` (a camera that lags)
         self._history: deque[tuple[float, FloatArray]] = deque()
 
     # ----- state ----------------------------------------------------------
+    @property
+    def nq(self) -> int:
+        """Number of joints of the simulated arm."""
+        return int(self.model.nq)
+
     @property
     def time(self) -> float:
         """Simulated time (s)."""
@@ -119,12 +131,12 @@ class Simulator:
         return SE3(m)
 
     def mass_matrix(self) -> FloatArray:
-        """MuJoCo's joint mass matrix at the current state (with armature)."""
+        """MuJoCo's joint mass matrix (n, n) at the current state (with armature)."""
         mujoco.mj_fullM(self.model, self.data, self._M)
         return self._M.copy()
 
     def body_jacobian(self) -> FloatArray:
-        """MuJoCo's flange body Jacobian at the current state, rows (v, w)."""
+        """MuJoCo's flange body Jacobian (6, n) at the current state, rows (v, w)."""
         mujoco.mj_jacBody(self.model, self.data, self._jacp, self._jacr, self._flange_id)
         R = self.data.xmat[self._flange_id].reshape(3, 3)
         self._J[:3] = R.T @ self._jacp
@@ -167,7 +179,10 @@ class Simulator:
         J_inv, _ = damped_inverse(self.body_jacobian())
         qd_des = J_inv @ self._velocity_cmd
         M = self.mass_matrix()
-        tau = self.data.qfrc_bias + M @ (self.velocity_gain * (qd_des - self.data.qvel))
+        bias = self.data.qfrc_bias
+        if self.plant.arm.gravity_by_arm:
+            bias = bias - self.data.qfrc_gravcomp  # the plant compensates gravity already
+        tau = bias + M @ (self.velocity_gain * (qd_des - self.data.qvel))
         lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
         self.data.ctrl[:] = np.clip(tau, lo, hi)
 
@@ -228,7 +243,7 @@ class Simulator:
 
 
 class SimArm(Device):
-    """The simulated xArm6 as an :class:`~geoservo.hardware.Arm` (torque and velocity drive)."""
+    """The simulated arm as an :class:`~geoservo.hardware.Arm` (torque and velocity drive)."""
 
     drives = frozenset({"torque", "velocity"})
 
