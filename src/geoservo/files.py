@@ -11,10 +11,11 @@ Two npz layouts:
   ``depth_m`` (H, W) float32 metres or ``depth_image`` (H, W) uint16 z16 units of
   ``depth_scale`` m (default 0.001: millimetres; 0 no reading, 65535 saturated) or
   float metres; ``depth_m`` is preferred when both are present. Optional ``pose`` (4, 4)
-  flange pose in the base frame (m), ``q_vals`` (6,) or (6, 1) joint angles (rad), ``t``
+  flange pose in the base frame (m), ``q_vals`` (n,) or (n, 1) joint angles (rad; n the arm's
+  joints), ``t``
   (s).
 - **Stack** (a recording, :func:`save_recording`): ``depth`` (K, H, W) as above, ``t`` (K,)
-  timestamps (s); optional ``index`` (K,), ``q`` (K, 6) joint angles (rad), ``poses``
+  timestamps (s); optional ``index`` (K,), ``q`` (K, n) joint angles (rad), ``poses``
   (K, 4, 4).
 
 Either may carry the intrinsics ``fx fy cx cy width height`` (px), ``min_range max_range``
@@ -78,7 +79,7 @@ class StoredFrame:
         intrinsics: the file's intrinsics, else the ones given to :func:`read_frames`.
         stored_intrinsics: the file carries its own ``fx fy cx cy``.
         t: recorded time, s, or ``None``.
-        q: (6,) joint angles, rad, or ``None``.
+        q: (n,) joint angles, rad, or ``None``.
         pose: (4, 4) flange pose in the base frame, m, or ``None``.
         source: ``file`` or ``file[i]`` (a stack's i-th frame).
     """
@@ -162,11 +163,17 @@ def _depth_array(data: Any, key: str, path: Path, ndim: int) -> NDArray[Any]:
 
 
 def _joint_angles(value: Any, path: Path, key: str, count: int) -> FloatArray:
+    """``count == 1``: (n,) from (n,), (n, 1) or (1, n); else (count, n) from (count, n) (or
+    (count, n, 1)): n joints, as many as the arm has (6 for the xArm6, 7 for the FR3)."""
     q = np.asarray(value, dtype=np.float64)
-    if q.size != 6 * count or not np.all(np.isfinite(q)):
-        shape = "6" if count == 1 else f"({count}, 6)"
-        raise FileFormatError(f"{path}: key '{key}' must hold {shape} finite values, got shape {q.shape}")
-    return q.reshape(6) if count == 1 else q.reshape(count, 6)
+    n = q.size // count if count > 0 else 0
+    shape_ok = np.squeeze(q).ndim <= 1 if count == 1 else (q.ndim >= 1 and q.shape[0] == count)
+    if n < 1 or q.size != n * count or not shape_ok or not np.all(np.isfinite(q)):
+        shape = "n" if count == 1 else f"({count}, n)"
+        raise FileFormatError(
+            f"{path}: key '{key}' must hold {shape} finite joint angles (n joints), got shape {q.shape}"
+        )
+    return q.reshape(n) if count == 1 else q.reshape(count, n)
 
 
 def _poses(value: Any, path: Path, key: str, count: int) -> FloatArray:
@@ -267,7 +274,7 @@ class TargetFile:
     Attributes:
         path: the file.
         pose: (4, 4) flange pose in the base frame, m (as stored).
-        q: (6,) joint angles at the target, rad, or ``None`` if the file has no ``q_vals``.
+        q: (n,) joint angles at the target, rad, or ``None`` if the file has no ``q_vals``.
         depth_m: (H, W) target depth map, m (0 = no reading).
         intrinsics: the stored intrinsics, or ``None``.
         T_flange_cam: (4, 4) stored hand-eye transform, or ``None``.
@@ -397,7 +404,7 @@ def write_target(
     depth = np.asarray(depth_m, dtype=np.float64)
     arrays: dict[str, Any] = {
         "pose": np.asarray(pose, dtype=np.float64).reshape(4, 4),
-        "q_vals": np.asarray(q, dtype=np.float64).reshape(6, 1),
+        "q_vals": np.asarray(q, dtype=np.float64).reshape(-1, 1),
         "depth_image": depth_to_z16(depth, DEPTH_SCALE),
         "depth_m": np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32),
         **_intrinsic_arrays(intrinsics),
@@ -429,7 +436,7 @@ def save_recording(
     Args:
         path: output file (``.npz`` is appended if missing).
         frames: the depth frames (metres, 0 invalid), all the same shape and intrinsics.
-        q: optional (K, 6) joint angles, rad, one row per frame.
+        q: optional (K, n) joint angles, rad, one row per frame.
         poses: optional (K, 4, 4) flange poses in the base frame, m.
         depth_dtype: ``"uint16"``: z16 units of ``depth_scale`` m (the z16 codec);
             ``"float32"``: metres.
@@ -472,9 +479,9 @@ def save_recording(
         raise ValueError(f"depth_dtype must be 'uint16' or 'float32', got {depth_dtype!r}")
     if q is not None:
         qa = np.asarray(q, dtype=np.float64)
-        if qa.size != k * 6:
-            raise ValueError(f"q must be ({k}, 6), got {qa.shape}")
-        arrays["q"] = qa.reshape(k, 6)
+        if qa.ndim < 1 or qa.shape[0] != k or qa.size == 0 or qa.size % k:
+            raise ValueError(f"q must be ({k}, n) joint angles (n joints), got {qa.shape}")
+        arrays["q"] = qa.reshape(k, qa.size // k)
     if poses is not None:
         pa = np.asarray(poses, dtype=np.float64)
         if pa.shape != (k, 4, 4):

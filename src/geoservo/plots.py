@@ -8,13 +8,14 @@ functions and always with the non-interactive ``Agg`` backend; nothing is shown.
 Keys, for each run name ``N`` (for instance ``"pose1"``):
 
 - ``N_t`` (T,) time, s
-- ``N_q`` (T, 6), ``N_qd`` (T, 6) joint angles (rad) and rates (rad/s)
+- ``N_q`` (T, n), ``N_qd`` (T, n) joint angles (rad) and rates (rad/s), n the arm's joints
 - ``N_T_base_flange`` (T, 4, 4) flange pose in the base frame, m
 - ``N_u`` (T, 6) applied wrench, force (N) then torque (N m)
 - ``N_H``, ``N_H_d`` (T,) Hamiltonian and desired (shaped) energy against the target in
   use, J; optional ``N_H_d_taught`` (against the taught pose) and ``N_energy_injected``
   (energy injected by target updates since the previous row), J
-- optional ``N_u_gravity`` (T, 6), the gravity part of ``N_u``; Fig. 5(d) plots ``N_u - N_u_gravity``
+- optional ``N_u_gravity`` (T, 6), the gravity part of ``N_u`` (what the law added: zero where the
+  arm compensates gravity itself); Fig. 5(d) plots ``N_u - N_u_gravity``
 - ``N_geodesic``, ``N_delta_p``, ``N_delta_R`` (T,) the paper's distance ``d`` and its
   two parts (paper Appendix B; dimensionless, as the paper reports them)
 - ``N_kinetic`` (T,) kinetic energy, J

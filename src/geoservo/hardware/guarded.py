@@ -54,7 +54,7 @@ class GuardedArm(Device):
         config: limits and watchdogs (safe defaults).
         dry_run: connect and read state, but only log motion commands.
         log: logger for commands, refusals and stops.
-        jacobian: ``q (6,) rad -> J_b (6, 6)`` body Jacobian; enables the
+        jacobian: ``q (n,) rad -> J_b (6, n)`` body Jacobian (n the arm's joints); enables the
             joint-speed limit (without it only the Cartesian limits apply). It is
             evaluated at the latest state read through :meth:`read_joint_state`
             (read once on the first command if none was), so read the state
@@ -67,7 +67,7 @@ class GuardedArm(Device):
             connect the arm's TCP point is added when it has a TCP offset
             (``arm.T_flange_tcp``, the xArm backend's): the controller checks
             its TCP boundary (the same box) there.
-        joint_limits: ``(lower, upper)`` joint limits, rad: enables the
+        joint_limits: ``(lower, upper)`` (n,) joint limits, rad: enables the
             joint-limit slow-down (with ``jacobian``).
     """
 

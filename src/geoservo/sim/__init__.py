@@ -1,4 +1,5 @@
-"""MuJoCo simulation edge: the xArm6 plant, the eye-in-hand depth camera, the square-hole scene.
+"""MuJoCo simulation edge: the arm's plant (xArm6, FR3, any URDF/MJCF), the eye-in-hand depth
+camera, the square-hole scene.
 
 The controller never imports this package; the servo loop talks to it through
 the :class:`geoservo.hardware.Arm` and :class:`geoservo.hardware.DepthCamera`
