@@ -386,6 +386,10 @@ def build_plant(
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.ctrlrange = [-effort[i], effort[i]]
     flange = _flange_body(spec, arm, joints)
+    if flange.name not in {j.parent.name for j in joints}:
+        # a body without a joint of its own (a fixed flange link) would be fused into its
+        # parent by the URDF importer's fusestatic, and the simulator needs it by name
+        spec.compiler.fusestatic = False
     T = camera.T_flange_cam
     R_mj = T.rotation @ R_OPTICAL_MUJOCO
     quat = np.zeros(4)

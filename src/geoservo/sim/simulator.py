@@ -67,6 +67,8 @@ class Simulator:
         self._flange_id = mujoco.mj_name2id(
             self.model, mujoco.mjtObj.mjOBJ_BODY, self.plant.arm.plant_flange
         )
+        if self._flange_id < 0:
+            raise ValueError(f"arm.flange: the simulator's model has no body {self.plant.arm.plant_flange!r}")
         self._mocap_id = int(
             self.model.body_mocapid[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, FEATURE_BODY)]
         )
