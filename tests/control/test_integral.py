@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from tests.arms import ARMS, get_arm
 from tests.conftest import INITIAL_Q, TARGET_Q, random_configurations
 
 from geoservo.control import Gains, geometric_error
@@ -137,10 +138,11 @@ def _closed_loop(
     z0: np.ndarray,
     steps: int,
     zr0: np.ndarray | None = None,
+    target_q: np.ndarray = TARGET_Q,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    sim = Simulator(PlantSettings(joint_damping=(0.0,) * 6))
+    sim = Simulator(PlantSettings(joint_damping=(0.0,) * arm.nq, arm=arm.arm))
     data = arm.create_data()
-    target = forward_kinematics(arm, data, TARGET_Q)
+    target = forward_kinematics(arm, data, target_q)
     shift = integral_shift(law.integral, law.gains)
     shift_r = rest_shift(law.integral, law.gains)
     sim.reset(q0)
@@ -152,7 +154,7 @@ def _closed_loop(
         cmd, state_next = law.step(terms, target, state)
         w = terms.xi + shift * state.z + shift_r * state.z_rest
         W.append(cmd.H_ext)
-        diss.append(-float(w @ law.gains.Kd @ w))
+        diss.append(-float(w @ law.gains.Kd @ w) + cmd.null_dissipation)
         zs.append(state.z)
         zrs.append(state.z_rest)
         state = state_next
@@ -162,10 +164,13 @@ def _closed_loop(
     return np.array(W), np.array(diss), np.array(zs), np.array(zrs)
 
 
-def test_extended_energy_never_increases_along_the_simulated_closed_loop(arm: ArmModel) -> None:
+@pytest.mark.parametrize("name", ARMS)
+def test_extended_energy_never_increases_along_the_simulated_closed_loop(name: str) -> None:
     """Exact model, no friction: W = 1/2 w^T Mt w + V + 1/2 z^T Lambda z + 1/2 z_r^T Lambda_r z_r
     never rises and dW/dt = -w^T K_d w with both gates open (finite differences along the
     MuJoCo run), with both integrators started away from zero so that every term of u_I matters."""
+    case = get_arm(name)
+    arm = case.model()
     integral = IntegralSettings(  # gates always open: the balance is an equality
         Ki=np.array([1.5, 1.5, 1.5, 0.5, 0.5, 0.5]),  # the two together: 3 / 1 (the zero-order
         radius=10.0,  # hold's error grows with the total gain)
@@ -180,10 +185,10 @@ def test_extended_energy_never_increases_along_the_simulated_closed_loop(arm: Ar
         rest_limit_force=1e3,
         rest_limit_moment=1e3,
     )
-    law = ServoLaw(effort_limits=arm.effort_limits, integral=integral)
+    law = ServoLaw(effort_limits=arm.effort_limits, integral=integral, gravity_by_arm=arm.gravity_by_arm)
     z0 = np.array([0.5, -0.3, 0.4, 0.05, -0.05, 0.02])
     zr0 = np.array([-0.1, 0.2, 0.1, -0.02, 0.03, 0.01])
-    W, diss, zs, zrs = _closed_loop(arm, law, INITIAL_Q["pose1"], z0, 1500, zr0)
+    W, diss, zs, zrs = _closed_loop(arm, law, case.initial_q["pose1"], z0, 1500, zr0, case.target_q)
     dt = law.dt
     assert W[-1] < 0.5 * W[0]
     assert np.diff(W).max() < 1e-7 * W[0]

@@ -3,36 +3,42 @@
 from __future__ import annotations
 
 import numpy as np
-from tests.conftest import INITIAL_Q, TARGET_Q
+import pytest
+from tests.arms import ARMS, get_arm
 
 from geoservo.control.servo_law import LawState, ServoLaw, SpeedLimits
-from geoservo.robot import ArmModel, compute_terms, forward_kinematics
+from geoservo.robot import compute_terms, forward_kinematics
 
 
-def _kinematic_run(with_mt_rate: bool, steps: int = 1500, dt: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
-    """An arm that follows the commanded body twist exactly (q += dt J_b^-1 xi): returns
-    H_d per step and the dissipation -xi^T K_d xi per step."""
-    arm = ArmModel.build()
+def _kinematic_run(
+    with_mt_rate: bool, steps: int = 1500, dt: float = 0.004, name: str = "xarm6"
+) -> tuple[np.ndarray, np.ndarray]:
+    """An arm that follows the commanded body twist exactly (q += dt J_b^-1 xi; on a redundant
+    arm through the pseudo-inverse, as its velocity servo does): returns H_d per step and the
+    dissipation -xi^T K_d xi per step."""
+    case = get_arm(name)
+    arm = case.model()
     data = arm.create_data()
-    target = forward_kinematics(arm, data, TARGET_Q)
+    target = forward_kinematics(arm, data, case.target_q)
     law = ServoLaw(drive="velocity", dt=dt, limits=SpeedLimits(10.0, 10.0, 10.0))  # unsaturated
-    q = INITIAL_Q["pose3"].copy()
+    q = case.initial_q["pose3"].copy()
     state = LawState()
     Hd, diss = [], []
     for _ in range(steps):
-        terms = compute_terms(arm, data, q, np.zeros(6))
+        terms = compute_terms(arm, data, q, np.zeros(arm.nq))
         if not with_mt_rate:
             state = LawState(state.xi_ref, None)  # the reference model before issue 9
         cmd, state = law.step(terms, target, state)
         assert not cmd.saturated
         Hd.append(cmd.H_d)
         diss.append(-float(state.xi_ref @ law.gains.Kd @ state.xi_ref))
-        q = q + dt * terms.J_b_inv @ cmd.twist
+        q = q + dt * terms.joint_speed_inverse @ cmd.twist
     return np.array(Hd), np.array(diss)
 
 
-def test_reference_model_energy_balance_with_the_rate_of_Mt() -> None:
-    Hd, diss = _kinematic_run(True)
+@pytest.mark.parametrize("name", ARMS)
+def test_reference_model_energy_balance_with_the_rate_of_Mt(name: str) -> None:
+    Hd, diss = _kinematic_run(True, name=name)
     assert Hd[-1] < 1e-3 * Hd[0]
     rises = np.diff(Hd)
     assert rises.max() < 1e-6 * Hd[0]  # non-increasing, to the discretisation
