@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from tests.arms import ARMS, get_arm
 from tests.conftest import INITIAL_Q, TARGET_Q, random_configurations
 
 from geoservo.control import Gains, geometric_error
@@ -31,12 +32,20 @@ def arm() -> ArmModel:
     return ArmModel.build()
 
 
-@pytest.fixture(scope="module")
-def start(arm: ArmModel) -> tuple[PortHamiltonianSystem, SE3, SE3]:
-    """The paper scene: Mt at pose 1, the taught target."""
+@pytest.fixture(scope="module", params=ARMS)
+def start(request: pytest.FixtureRequest) -> tuple[PortHamiltonianSystem, SE3, SE3, str]:
+    """The paper scene on each arm: Mt at pose 1 (on the FR3 the redundant arm's task-space
+    mass ``(J M^-1 J^T)^-1``), the taught target."""
+    case = get_arm(request.param)
+    arm = case.model()
     data = arm.create_data()
-    terms = compute_terms(arm, data, INITIAL_Q["pose1"], np.zeros(6))
-    return PortHamiltonianSystem(terms.Mt), terms.T_base_flange, forward_kinematics(arm, data, TARGET_Q)
+    terms = compute_terms(arm, data, case.initial_q["pose1"], np.zeros(case.nq))
+    return (
+        PortHamiltonianSystem(terms.Mt),
+        terms.T_base_flange,
+        forward_kinematics(arm, data, case.target_q),
+        case.name,
+    )
 
 
 def test_spring_potential_gradient_maps_to_the_geometric_error() -> None:
@@ -69,10 +78,10 @@ def _free_drift(system: PortHamiltonianSystem, pose: SE3, dt: float, duration: f
     return float(np.abs(traj.H - traj.H[0]).max() / traj.H[0])
 
 
-def test_proposition_1_on_the_ph_ode(start: tuple[PortHamiltonianSystem, SE3, SE3]) -> None:
+def test_proposition_1_on_the_ph_ode(start: tuple[PortHamiltonianSystem, SE3, SE3, str]) -> None:
     """u = 0: H conserved to integration error, free body and in a spring field; the error
     falls at RK4's order; the interconnection does it (no dissipation anywhere)."""
-    system, pose, target = start
+    system, pose, target, name = start
     sprung = PortHamiltonianSystem(system.Mt, SpringPotential(target, 40 * np.eye(3), 4 * np.eye(3)))
     for s in (system, sprung):
         d1 = _free_drift(s, pose, 0.001, 2.0)
@@ -83,12 +92,14 @@ def test_proposition_1_on_the_ph_ode(start: tuple[PortHamiltonianSystem, SE3, SE
     # the momentum actually moves (the gyroscopic term is not zero): a real test of J
     traj = simulate(system, PortHamiltonianState(pose, system.Mt @ np.ones(6)), 0.5, 0.001)
     assert np.linalg.norm(traj.momentum(-1) - traj.momentum(0)) > 0.1 * np.linalg.norm(traj.momentum(0))
-    assert traj.orthogonality.max() < 1e-9
+    # the rotation stays orthogonal to RK4's error: 1e-9 on the xArm; 1.6e-9 measured on the
+    # FR3 (its lighter task-space mass turns the same twist's gyroscopic term faster)
+    assert traj.orthogonality.max() < (1e-9 if name == "xarm6" else 2e-9)
 
 
-def test_theorem_1_on_the_ph_ode(start: tuple[PortHamiltonianSystem, SE3, SE3]) -> None:
+def test_theorem_1_on_the_ph_ode(start: tuple[PortHamiltonianSystem, SE3, SE3, str]) -> None:
     """u = u_ES + u_DI on the paper's model: H_d non-increasing, dH_d/dt = -xi^T K_d xi, converges."""
-    system, pose, target = start
+    system, pose, target, _ = start
     gains = Gains()
     dt = 0.001
     traj = simulate(system, PortHamiltonianState(pose, np.zeros(6)), 8.0, dt, pose_law(target, gains))
