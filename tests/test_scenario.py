@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from geoservo.cli import main
@@ -155,3 +156,67 @@ def test_transport_and_image_settings_parse() -> None:
         parse_scenario(tomllib.loads(MINIMAL + "[transport]\ncolour = 1\n"))
     with pytest.raises(ScenarioError, match="transport"):
         parse_scenario(tomllib.loads(MINIMAL + "[transport]\nkind = 'voxels'\n"))
+
+
+# ----- the arm: [arm] model, and joint vectors sized by it ---------------------------------
+
+FR3_EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "fr3_square_hole.toml"
+
+
+def test_fr3_scenario_loads_with_a_seven_joint_model() -> None:
+    from geoservo.pipeline import build_controller
+
+    s = load_scenario(FR3_EXAMPLE)
+    arm = s.arm_description
+    assert s.arm.model == "fr3" and arm.name == "fr3" and arm.nq == 7 and arm.gravity_by_arm
+    assert s.model.arm == arm and s.plant.arm == arm
+    assert len(s.target_q) == 7 and all(len(p.q) == 7 for p in s.initial) and len(s.initial) == 4
+    assert s.plant.armature == arm.armature and s.model.armature == arm.armature
+    assert s.controller.nullspace.posture == s.target_q  # the posture defaults to the target
+    assert s.controller.nullspace.damping == 2.0 and not s.controller.nullspace.has_spring
+    c = build_controller(s)
+    assert c.model.nq == 7 and c.model.redundant
+    assert c.law.gravity_by_arm and c.law.nullspace == s.controller.nullspace
+    np.testing.assert_array_equal(c.law.effort_limits, [87.0] * 4 + [12.0] * 3)
+
+
+def test_joint_vectors_are_sized_by_the_arm() -> None:
+    import tomllib
+
+    fr3_min = "[arm]\nmodel = 'fr3'\n" + MINIMAL  # the xArm's six angles on a 7-joint arm
+    with pytest.raises(ScenarioError, match=r"target\.q: expected 7 values, got 6"):
+        parse_scenario(tomllib.loads(fr3_min))
+    q7 = "[0.1, -0.25, 0.05, -2.25, 0.05, 2.0, 0.9]"
+    text = f"[arm]\nmodel = 'fr3'\n[target]\nq = {q7}\n[[initial]]\nname = 'a'\nq = {q7}\n"
+    s = parse_scenario(tomllib.loads(text))
+    assert s.model.arm.nq == 7
+    for extra, field in (
+        ("[plant]\narmature = [0.1, 0.1, 0.1, 0.1, 0.1, 0.1]\n", r"plant\.armature: expected 7 values"),
+        ("[model]\narmature = [0.1, 0.1]\n", r"model\.armature: expected 7 values"),
+        ("[controller]\nposture = [0, 0, 0, 0, 0, 0]\n", r"controller\.posture: expected 7 values"),
+        ("[controller]\nnullspace_damping = [1, 1]\n", r"controller\.nullspace_damping: expected 7"),
+    ):
+        with pytest.raises(ScenarioError, match=field):
+            parse_scenario(tomllib.loads(text + extra))
+    spring = "[controller]\nnullspace_stiffness = 3.0\nposture = " + q7 + "\n"
+    s = parse_scenario(tomllib.loads(text + spring))
+    assert s.controller.nullspace.has_spring
+    s = parse_scenario(tomllib.loads(text.replace("model = 'fr3'", "model = 'fr3'\ngravity_by_arm = false")))
+    assert not s.arm_description.gravity_by_arm and not s.plant.arm.gravity_by_arm
+
+
+def test_arm_from_a_urdf_path_relative_to_the_scenario(tmp_path: Path) -> None:
+    import shutil
+
+    from geoservo.robot import fr3
+
+    shutil.copy(fr3().urdf, tmp_path / "my_arm.urdf")
+    q7 = "[0.1, -0.25, 0.05, -2.25, 0.05, 2.0, 0.9]"
+    f = tmp_path / "s.toml"
+    f.write_text(
+        f"[arm]\nmodel = 'my_arm.urdf'\nflange = 'link8'\n"
+        f"[target]\nq = {q7}\n[[initial]]\nname = 'a'\nq = {q7}\n"
+    )
+    s = load_scenario(f)
+    assert s.arm_description.name == "my_arm" and s.arm_description.urdf == tmp_path / "my_arm.urdf"
+    assert s.arm_description.flange == "link8" and s.model.arm.nq == 7
