@@ -152,7 +152,21 @@ class PlaybackSource:
             raise
 
     def stop(self) -> None:
-        pipeline, self._pipeline, self._playback = self._pipeline, None, None
+        """Stop the playback, then the pipeline.
+
+        A non-real-time playback blocks in its dispatcher while the pipeline's queue is
+        full; stopping the pipeline then races the blocked delivery, which librealsense has
+        deadlocked or aborted on (librealsense#3126, #9446; PR #4758, #8625). Pausing the
+        playback and letting it run in real time first unblocks the dispatcher.
+        """
+        pipeline, playback = self._pipeline, self._playback
+        self._pipeline, self._playback = None, None
+        if playback is not None:
+            for step in (playback.pause, lambda: playback.set_real_time(True)):
+                try:
+                    step()
+                except RuntimeError as exc:  # already stopped at the end of the file
+                    log.debug("playback stop: %s", exc)
         if pipeline is not None:
             pipeline.stop()
 
