@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from geoservo.hardware.interfaces import DepthCamera, DepthFrame
+from geoservo.hardware.interfaces import DepthCamera, DepthFrame, release_reading_thread
 from geoservo.image_term import FrameJob, FrameSolution, ImageFrameInfo, ImageTerm
 
 log = logging.getLogger(__name__)
@@ -248,6 +248,15 @@ class FrameReader:
         return self
 
     def _read(self) -> None:
+        try:
+            self._loop()
+        finally:
+            try:
+                release_reading_thread(self.camera)
+            except Exception:
+                log.exception("releasing the camera's thread resources failed")
+
+    def _loop(self) -> None:
         next_t = self._clock()
         while not self._stop.is_set():
             try:

@@ -540,3 +540,24 @@ def test_the_reduced_mode_during_a_run_and_after(taught: Path, tmp_path: Path) -
     assert seen["speed"] == pytest.approx(30.0 * 1.25, rel=1e-6)  # 25 % above the host's flange limit
     assert seen["box"] == [650, -650, 650, -650, 750, 0]
     assert rig.c.reduced_on == 0 and rig.c.fence_on == 0  # restored
+
+
+def test_hybrid_on_the_emulator_solves_off_the_control_thread(taught: Path, tmp_path: Path) -> None:
+    """Hybrid mode on a real (emulated) arm: the OT solves run on the image thread, the loop never
+    waits for one, and the run still closes in on the target."""
+    out = tmp_path / "out"
+    q0 = map(repr, INITIAL_Q["pose1"].tolist())
+    with emulator_process(tmp_path / "controller.json", "--q", *q0) as (k, _record):
+        rc = cli(
+            "servo", "--arm", "xarm", "--ip", "127.0.0.1", "--port-offset", str(k), "--camera", "sim",
+            "--target", taught, "--out", out, "--no-figures", "-q", "--max-time", "4", "--mode", "hybrid",
+        )  # fmt: skip
+    s = assert_whole(out)
+    assert rc == 1 and s["error"] is None, s["error"]
+    (run,) = s["runs"]
+    image = run["image"]
+    assert image["solves"] > 10 and image["on_control_thread"] is False
+    assert image["latency_ms_median"] > 0
+    with np.load(out / "trajectories.npz") as traj:
+        err = traj["servo_position_error"]
+    assert err[-1] < err[0]

@@ -99,5 +99,10 @@ class ArmFollowingCamera(Device):
         self._index += 1
         return DepthFrame(self._clock(), self.sim.render_depth(), self.intrinsics, self._index)
 
+    def release_thread(self) -> None:
+        """Close the renderer in the thread that rendered (an EGL context is current in one
+        thread only: closing it from another fails with EGL_BAD_ACCESS)."""
+        self.sim.close_renderer()
+
 
 __all__ = ["ArmFollowingCamera", "JointTap"]

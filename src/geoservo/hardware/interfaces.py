@@ -153,3 +153,15 @@ class CameraWrapper(Device):
     def read_depth(self) -> DepthFrame:
         return self.camera.read_depth()
 
+    def release_thread(self) -> None:
+        """The reading thread ends: let the wrapped camera free what it holds in that thread."""
+        release_reading_thread(self.camera)
+
+
+def release_reading_thread(camera: object) -> None:
+    """Call ``camera.release_thread()`` if it has one (a renderer whose GL context belongs to the
+    thread that read it, :class:`~geoservo.hardware.follow.ArmFollowingCamera`)."""
+    release = getattr(camera, "release_thread", None)
+    if callable(release):
+        release()
+

@@ -220,6 +220,12 @@ class Simulator:
         self._frame_index += 1
         return depth
 
+    def close_renderer(self) -> None:
+        """Close the depth renderer (from the thread that rendered); the next render makes a new one."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
     def render_depth_delayed(self) -> FloatArray:
         """The depth image of the arm's pose ``camera.latency_ms`` ago (the newest kept state
         at or before then; the current one when nothing older is kept): a camera that lags.
