@@ -175,3 +175,46 @@ def test_a_simulated_hybrid_run_charges_the_solve_in_simulated_time(tmp_path: Pa
     assert lat.size and lat.min() >= 70.0 - 1e-6  # 20 ms latency + 50 ms solve
     assert outs["slow"]["image"]["on_control_thread"] is True  # simulated: solved in the loop, charged
     assert outs["slow"]["final_position_error_m"] != outs["free"]["final_position_error_m"]
+
+
+def test_the_process_estimator_gives_the_same_estimate_as_a_solve_here() -> None:
+    """A real image term (the disturbance scenario's taught view, then a frame from pose2):
+    solved in the worker process, applied here, the estimate equals the in-process one."""
+    import os
+
+    from geoservo.image_worker import ProcessEstimator
+    from geoservo.pipeline import build_controller, teach_in_simulator
+    from geoservo.scenario import load_scenario
+    from geoservo.sim.simulator import Simulator
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    scenario = load_scenario("disturbance")
+    controller = build_controller(scenario)
+    sim = Simulator(scenario.plant, scenario.camera, scenario.scene)
+    try:
+        teaching = teach_in_simulator(sim, scenario, controller.model)
+        here, there = controller.image_term(teaching), controller.image_term(teaching)
+        assert here is not None and there is not None
+        depth = sim.render_depth()  # the taught view with the feature moved (the scenario's disturbance)
+        T = sim.flange_pose()
+    finally:
+        sim.close()
+    K = scenario.camera.intrinsics
+    job_here, job_there = here.job(depth, K, T), there.job(depth, K, T)
+    assert job_here is not None and job_there is not None
+    expected = here.apply(here.solve(job_here))
+    est = ProcessEstimator(there)
+    try:
+        est.submit(job_there, 0.0)
+        deadline = time.monotonic() + 60.0
+        info = None
+        while info is None and time.monotonic() < deadline:
+            info = est.poll(1.0)
+            time.sleep(0.01)
+    finally:
+        est.close()
+    assert info is not None and info.accepted == expected.accepted and info.ran
+    assert est.stats.worker == "process" and est.stats.solved == 1
+    assert threading.get_ident() not in (est.stats.threads or set())
+    assert here.estimate is not None and there.estimate is not None
+    np.testing.assert_allclose(there.estimate.matrix, here.estimate.matrix, atol=1e-6)  # float32 depth

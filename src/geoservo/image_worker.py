@@ -10,8 +10,10 @@ while one runs waits in a one-frame slot (a newer frame replaces it).
 
 Two estimators, one interface (:class:`Estimator`):
 
-- :class:`ThreadedEstimator` (a real arm, the ROS node, the Franka callback):
-  the solves run on a thread of their own; a result is ready when it is done.
+- :class:`ProcessEstimator` (a real arm, the ROS node, the Franka callback): the
+  solves run in a process of their own, so none holds the control process's
+  interpreter lock; a result is ready when it is done. :class:`ThreadedEstimator`
+  does the same on a thread (lighter, but its Python parts hold the lock).
 - :class:`ScheduledEstimator` (the simulator): time is simulated, so the solve
   runs when the frame is handed over, and its result is held back until
   ``t_frame + frame_latency + compute`` in simulated time (``compute``: the
@@ -24,12 +26,15 @@ On a real arm the camera is read off the control thread too (:class:`FrameReader
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+
+import numpy as np
 
 from geoservo.hardware.interfaces import DepthCamera, DepthFrame, release_reading_thread
 from geoservo.image_term import FrameJob, FrameSolution, ImageFrameInfo, ImageTerm
@@ -47,7 +52,9 @@ class EstimatorStats:
         replaced: frames dropped from the slot by a newer one before their solve began.
         latency_s: per applied result, time from its frame to its use, s (frame latency,
             waiting, compute).
-        threads: the thread identities the solves ran on.
+        threads: the thread identities the solves ran on (a worker process: minus its pid).
+        worker: where the solves run: ``"scheduled"`` (the simulator's loop, charged in
+            simulated time), ``"thread"`` or ``"process"``.
     """
 
     submitted: int = 0
@@ -55,6 +62,7 @@ class EstimatorStats:
     replaced: int = 0
     latency_s: list[float] | None = None
     threads: set[int] | None = None
+    worker: str = ""
 
     def __post_init__(self) -> None:
         self.latency_s = [] if self.latency_s is None else self.latency_s
@@ -90,7 +98,7 @@ class ScheduledEstimator:
         self.term = term
         self.frame_latency_s = float(frame_latency_s)
         self.compute_s = compute_s
-        self.stats = EstimatorStats()
+        self.stats = EstimatorStats(worker="scheduled")
         self._running: tuple[FrameSolution, float, float] | None = None  # solution, t_frame, t_done
         self._slot: tuple[FrameJob, float] | None = None
         self._free_at = -float("inf")
@@ -146,7 +154,7 @@ class ThreadedEstimator:
 
     def __init__(self, term: ImageTerm, name: str = "geoservo-image") -> None:
         self.term = term
-        self.stats = EstimatorStats()
+        self.stats = EstimatorStats(worker="thread")
         self._cond = threading.Condition()
         self._slot: tuple[FrameJob, float] | None = None
         self._done: list[tuple[FrameSolution, float]] = []
@@ -207,6 +215,111 @@ class ThreadedEstimator:
             log.warning("the image thread did not end within 5 s (a solve still running)")
 
 
+
+
+def _solve_in_process(conn: Any, term: ImageTerm) -> None:
+    """The worker process of :class:`ProcessEstimator`: jobs in, ``(error, ms)`` out, until ``None``."""
+    conn.send(("ready", None, 0.0))  # imported and unpickled: the run may start
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        try:
+            full = replace(job, depth_m=np.asarray(job.depth_m, dtype=np.float64))
+            solution = term.solve(full)
+            conn.send(("ok", solution.error, solution.ms))
+        except BaseException as exc:  # handed to the control process at its next poll
+            conn.send(("error", f"{type(exc).__name__}: {exc}", 0.0))
+
+
+class ImageWorkerError(RuntimeError):
+    """The image worker process failed (its message names the cause)."""
+
+
+class ProcessEstimator:
+    """Solves in a process of its own: no solve shares the control process's interpreter lock.
+
+    A thread's solve still holds the lock in its Python parts, which a 1 kHz callback or a
+    100 Hz command loop feels as jitter; a process does not. The taught measure is sent once
+    at start; each job goes as float32 depth (half the bytes) and comes back as the image
+    error alone (the job stays here).
+
+    Args:
+        term: the image term (picklable: settings, the taught measure, the hand-eye transform).
+        start_method: the multiprocessing start method (``"spawn"``: a clean interpreter,
+            safe beside threads and GL contexts).
+        ready_timeout_s: how long to wait for the worker's start (its imports), s.
+
+    Raises:
+        ImageWorkerError: the worker did not start in time.
+    """
+
+    def __init__(self, term: ImageTerm, start_method: str = "spawn", ready_timeout_s: float = 120.0) -> None:
+        import multiprocessing as mp
+
+        self.term = term
+        self.stats = EstimatorStats(worker="process")
+        ctx: Any = mp.get_context(start_method)
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_solve_in_process, args=(child, term), name="geoservo-image", daemon=True
+        )
+        self._proc.start()
+        child.close()
+        self._busy: tuple[FrameJob, float] | None = None
+        self._slot: tuple[FrameJob, float] | None = None
+        # wait for the worker's imports here, before the run starts, not during it
+        if not self._conn.poll(ready_timeout_s) or self._conn.recv()[0] != "ready":
+            self.close()
+            raise ImageWorkerError(f"the image worker process did not start within {ready_timeout_s:.0f} s")
+
+    def _send(self, job: FrameJob, t_frame: float) -> None:
+        light = replace(job, depth_m=np.asarray(job.depth_m, dtype=np.float32))
+        self._conn.send(light)
+        self._busy = (job, t_frame)
+
+    def submit(self, job: FrameJob, t_frame: float) -> None:
+        self.stats.submitted += 1
+        if self._busy is None:
+            self._send(job, t_frame)
+            return
+        if self._slot is not None:
+            self.stats.replaced += 1
+        self._slot = (job, t_frame)
+
+    def poll(self, now: float) -> ImageFrameInfo | None:
+        if self._busy is None or not self._conn.poll():
+            if self._busy is not None and not self._proc.is_alive():
+                raise ImageWorkerError(f"the image worker process ended (exit code {self._proc.exitcode})")
+            return None
+        status, payload, ms = self._conn.recv()
+        job, t_frame = self._busy
+        self._busy = None
+        if status != "ok":
+            raise ImageWorkerError(f"the image solve failed in the worker process: {payload}")
+        self.stats.solved += 1
+        assert self.stats.threads is not None and self.stats.latency_s is not None
+        self.stats.threads.add(-int(self._proc.pid or 0))  # a process, not a thread of this one
+        info = self.term.apply(FrameSolution(job, payload, float(ms)))
+        self.stats.latency_s.append(now - t_frame)
+        if self._slot is not None:
+            next_job, t_next = self._slot
+            self._slot = None
+            self._send(next_job, t_next)
+        return info
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError, ValueError):  # already closed
+            self._conn.send(None)
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            log.warning("the image worker process did not end within 5 s; terminating it")
+            self._proc.terminate()
+            self._proc.join(timeout=2.0)
+        self._conn.close()
 
 
 class FrameReader:
@@ -292,4 +405,12 @@ class FrameReader:
         self._thread.join(timeout=5.0)
 
 
-__all__ = ["Estimator", "EstimatorStats", "FrameReader", "ScheduledEstimator", "ThreadedEstimator"]
+__all__ = [
+    "Estimator",
+    "EstimatorStats",
+    "FrameReader",
+    "ImageWorkerError",
+    "ProcessEstimator",
+    "ScheduledEstimator",
+    "ThreadedEstimator",
+]

@@ -52,7 +52,7 @@ from geoservo.hardware.guarded import DecimatedArm, GuardedArm, GuardedCamera, c
 from geoservo.hardware.interfaces import Arm, DepthCamera
 from geoservo.hardware.safety import SafetyConfig
 from geoservo.hardware.xarm import XArmConfig
-from geoservo.image_worker import Estimator, FrameReader, ScheduledEstimator, ThreadedEstimator
+from geoservo.image_worker import Estimator, FrameReader, ProcessEstimator, ScheduledEstimator
 from geoservo.lie import SE3
 from geoservo.results import summary, write_summary, write_trajectories
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
@@ -537,7 +537,7 @@ def image_workers(
     """Where the camera is read and the image term solved, off the servo step.
 
     A real arm in real time: the camera on a :class:`~geoservo.image_worker.FrameReader`
-    thread and the solves on a :class:`~geoservo.image_worker.ThreadedEstimator` thread. The
+    thread and the solves in a :class:`~geoservo.image_worker.ProcessEstimator` process. The
     simulator (and a real-arm test on a virtual clock): the
     camera rendered at each frame time and the solves charged in simulated time
     (:class:`~geoservo.image_worker.ScheduledEstimator`, ``[controller] frame_latency`` and
@@ -548,9 +548,9 @@ def image_workers(
     reader: FrameReader | None = None
     # threads only when time is real: a test's virtual clock advances with the loop alone
     if session.real and isinstance(session.pacer, RealTimePacer):
+        if image_term is not None:  # started (and its imports done) before the camera runs
+            estimator = ProcessEstimator(image_term)
         reader = FrameReader(camera, 1.0 / controller.loop.camera_rate_hz, session.clock).start()
-        if image_term is not None:
-            estimator = ThreadedEstimator(image_term)
     elif image_term is not None:
         estimator = ScheduledEstimator(image_term, c.frame_latency_s, c.image_compute_s)
     try:

@@ -129,7 +129,7 @@ class RunLog:
     steps: int = 0
     saturated_steps: int = 0
     #: what the image estimator did (:func:`image_stats`); empty without an image term
-    image: dict[str, float | int | bool] = field(default_factory=dict)
+    image: dict[str, float | int | bool | str] = field(default_factory=dict)
 
     def append(self, **values: FloatArray | float) -> None:
         for k, v in values.items():
@@ -163,12 +163,13 @@ class FrameLaw(Protocol):
         ...
 
 
-def image_stats(stats: EstimatorStats) -> dict[str, float | int | bool]:
+def image_stats(stats: EstimatorStats) -> dict[str, float | int | bool | str]:
     """The ``image`` entry of a run's summary: solves, frames replaced while a solve ran, the
     latency from a frame to the use of its result (ms), and whether any solve ran on the
     control thread (this one)."""
     lat = 1e3 * np.asarray(stats.latency_s or [np.nan], dtype=float)
     return {
+        "worker": stats.worker,
         "frames": stats.submitted,
         "solves": stats.solved,
         "replaced": stats.replaced,

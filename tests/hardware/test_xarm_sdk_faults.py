@@ -543,20 +543,25 @@ def test_the_reduced_mode_during_a_run_and_after(taught: Path, tmp_path: Path) -
 
 
 def test_hybrid_on_the_emulator_solves_off_the_control_thread(taught: Path, tmp_path: Path) -> None:
-    """Hybrid mode on a real (emulated) arm: the OT solves run on the image thread, the loop never
-    waits for one, and the run still closes in on the target."""
+    """Hybrid mode on a real (emulated) arm: the OT solves run in the image worker process, the
+    loop never waits for one, and the run still closes in on the target.
+
+    The loop watchdog gets 20 periods (200 ms) as the ROS hybrid test does: with the renderer,
+    the SDK's threads, the emulator and the worker on two cores, the default 50 ms tripped
+    on a loaded machine (52 ms measured)."""
     out = tmp_path / "out"
     q0 = map(repr, INITIAL_Q["pose1"].tolist())
     with emulator_process(tmp_path / "controller.json", "--q", *q0) as (k, _record):
         rc = cli(
             "servo", "--arm", "xarm", "--ip", "127.0.0.1", "--port-offset", str(k), "--camera", "sim",
             "--target", taught, "--out", out, "--no-figures", "-q", "--max-time", "4", "--mode", "hybrid",
+            "--watchdog-periods", "20",
         )  # fmt: skip
     s = assert_whole(out)
     assert rc == 1 and s["error"] is None, s["error"]
     (run,) = s["runs"]
     image = run["image"]
-    assert image["solves"] > 10 and image["on_control_thread"] is False
+    assert image["solves"] > 10 and image["on_control_thread"] is False and image["worker"] == "process"
     assert image["latency_ms_median"] > 0
     with np.load(out / "trajectories.npz") as traj:
         err = traj["servo_position_error"]
