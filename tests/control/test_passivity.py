@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -192,3 +193,37 @@ def test_nonfinite_state_never_sends_nan(arm: ArmModel, caplog: pytest.LogCaptur
     with caplog.at_level(logging.ERROR):
         cmd, nxt = law.step(terms, target, bad)
     assert cmd.safe_fallback and np.all(cmd.twist == 0) and np.all(np.isfinite(nxt.xi_ref))
+
+
+def test_gravity_by_the_arm_and_the_null_space_term_in_one_step() -> None:
+    """One torque step on the FR3: without gravity (the arm's business), ``tau = J^T (u_ES + u_DI)
+    + N tau_0`` with ``u_gravity = 0``; with the law adding gravity, ``tau`` grows by ``G``
+    exactly; the null-space part is ``N (-D_n qd_n - K_n (q - q_0))`` and does not change the
+    task-space wrench. On the xArm6 there is no null-space term."""
+    case = get_arm("fr3")
+    arm = case.model()
+    data = arm.create_data()
+    rng = np.random.default_rng(5)
+    q, qd = case.initial_q["pose1"], rng.normal(scale=0.3, size=7)
+    terms = compute_terms(arm, data, q, qd)
+    target = forward_kinematics(arm, data, case.target_q)
+    ns = NullSpaceSettings(damping=1.5, stiffness=3.0, posture=tuple(case.target_q))
+    by_arm = ServoLaw(integral=IntegralSettings(Ki=np.zeros(6)), gravity_by_arm=True, nullspace=ns)
+    by_law = replace(by_arm, gravity_by_arm=False)
+    a, state = by_arm.step(terms, target, LawState())
+    b, _ = by_law.step(terms, target, LawState())
+    np.testing.assert_array_equal(a.u_gravity, 0.0)
+    np.testing.assert_allclose(b.u_gravity, terms.J_b_inv.T @ terms.gravity)
+    np.testing.assert_allclose(b.tau - a.tau, terms.gravity, atol=1e-12)
+    tau0 = -1.5 * terms.qd_null - 3.0 * (q - case.target_q)
+    assert a.tau_null is not None
+    np.testing.assert_allclose(a.tau_null, terms.null_projector @ tau0, atol=1e-12)
+    np.testing.assert_allclose(a.tau - a.tau_null, terms.J_b.T @ (a.u_ES + a.u_DI), atol=1e-10)
+    np.testing.assert_allclose(terms.J_b_inv.T @ a.tau_null, 0.0, atol=1e-10)  # no task-space wrench
+    assert a.null_dissipation == pytest.approx(-1.5 * float(terms.qd_null @ terms.qd_null))
+    np.testing.assert_array_equal(state.posture, case.target_q)
+    x = get_arm("xarm6")
+    xd = x.model().create_data()
+    xt = compute_terms(x.model(), xd, x.initial_q["pose1"], np.full(6, 0.1), coriolis=True)
+    cmd, xs = ServoLaw().step(xt, forward_kinematics(x.model(), xd, x.target_q), LawState())
+    assert cmd.tau_null is None and cmd.null_dissipation == 0.0 and xs.posture is None
