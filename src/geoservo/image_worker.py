@@ -249,20 +249,25 @@ class ProcessEstimator:
 
     Args:
         term: the image term (picklable: settings, the taught measure, the hand-eye transform).
-        start_method: the multiprocessing start method (``"spawn"``: a clean interpreter,
-            safe beside threads and GL contexts).
+        start_method: the multiprocessing start method. ``"forkserver"`` (default): a clean
+            server process, started once, imports the solver; each worker forks from it in
+            milliseconds, safe beside this process's threads and GL contexts.
         ready_timeout_s: how long to wait for the worker's start (its imports), s.
 
     Raises:
         ImageWorkerError: the worker did not start in time.
     """
 
-    def __init__(self, term: ImageTerm, start_method: str = "spawn", ready_timeout_s: float = 120.0) -> None:
+    def __init__(
+        self, term: ImageTerm, start_method: str = "forkserver", ready_timeout_s: float = 120.0
+    ) -> None:
         import multiprocessing as mp
 
         self.term = term
         self.stats = EstimatorStats(worker="process")
         ctx: Any = mp.get_context(start_method)
+        if start_method == "forkserver":  # the server imports once; each worker forks from it
+            ctx.set_forkserver_preload(["geoservo.image_term", "geoservo.image_worker"])
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_solve_in_process, args=(child, term), name="geoservo-image", daemon=True

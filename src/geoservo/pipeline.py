@@ -530,36 +530,50 @@ class RunOutcome:
         )
 
 
-@contextmanager
-def image_workers(
-    controller: Controller, session: Session, camera: DepthCamera, image_term: ImageTerm | None
-) -> Iterator[tuple[Estimator | None, FrameReader | None]]:
-    """Where the camera is read and the image term solved, off the servo step.
+def _threaded(session: Session) -> bool:
+    """Threads only for a real arm in real time: a test's virtual clock advances with the loop alone."""
+    return session.real and isinstance(session.pacer, RealTimePacer)
 
-    A real arm in real time: the camera on a :class:`~geoservo.image_worker.FrameReader`
-    thread and the solves in a :class:`~geoservo.image_worker.ProcessEstimator` process. The
-    simulator (and a real-arm test on a virtual clock): the
-    camera rendered at each frame time and the solves charged in simulated time
-    (:class:`~geoservo.image_worker.ScheduledEstimator`, ``[controller] frame_latency`` and
-    ``image_compute``).
+
+@contextmanager
+def image_estimator(
+    controller: Controller, session: Session, image_term: ImageTerm | None
+) -> Iterator[Estimator | None]:
+    """Where the image term is solved, off the servo step (``None`` without an image term).
+
+    A real arm in real time: a :class:`~geoservo.image_worker.ProcessEstimator` worker
+    process. The simulator (and a real-arm test on a virtual clock): the solves charged in
+    simulated time (:class:`~geoservo.image_worker.ScheduledEstimator`, ``[controller]
+    frame_latency`` and ``image_compute``).
     """
     c = controller.scenario.controller
     estimator: Estimator | None = None
-    reader: FrameReader | None = None
-    # threads only when time is real: a test's virtual clock advances with the loop alone
-    if session.real and isinstance(session.pacer, RealTimePacer):
-        if image_term is not None:  # started (and its imports done) before the camera runs
+    if image_term is not None:
+        if _threaded(session):
             estimator = ProcessEstimator(image_term)
-        reader = FrameReader(camera, 1.0 / controller.loop.camera_rate_hz, session.clock).start()
-    elif image_term is not None:
-        estimator = ScheduledEstimator(image_term, c.frame_latency_s, c.image_compute_s)
+        else:
+            estimator = ScheduledEstimator(image_term, c.frame_latency_s, c.image_compute_s)
     try:
-        yield estimator, reader
+        yield estimator
+    finally:
+        if estimator is not None:
+            estimator.close()
+
+
+@contextmanager
+def frame_reader(
+    controller: Controller, session: Session, camera: DepthCamera
+) -> Iterator[FrameReader | None]:
+    """A real arm in real time: the camera read on a :class:`~geoservo.image_worker.FrameReader`
+    thread (``None`` otherwise: the loop reads it at the camera's frame times)."""
+    reader = None
+    if _threaded(session):
+        reader = FrameReader(camera, 1.0 / controller.loop.camera_rate_hz, session.clock).start()
+    try:
+        yield reader
     finally:
         if reader is not None:
             reader.close()
-        if estimator is not None:
-            estimator.close()
 
 
 def startup_check(backend: Any, fk: Callable[[FloatArray], FloatArray], safety: SafetyConfig) -> float:
@@ -627,14 +641,21 @@ def _one_run(
     classical = frame_law(controller, teaching, session)  # bad settings raise before anything moves
     outcome = RunOutcome(None, session.start_q, guard=guard)
     try:
-        with sigterm_stops(), camera, guard if guard is not None else session.arm:
+        image_term = controller.image_term(teaching)
+        # the estimator (a worker process on a real arm: seconds of imports) starts before the
+        # devices connect, so its start-up counts against no watchdog and moves nothing
+        with (
+            image_estimator(controller, session, image_term) as estimator,
+            sigterm_stops(),
+            camera,
+            guard if guard is not None else session.arm,
+        ):
             if session.startup_check:
                 assert safety is not None
                 startup_check(session.arm, fk, safety)
-            image_term = controller.image_term(teaching)
             if observer is not None:
                 observer.watch(image_term)
-            with image_workers(controller, session, camera, image_term) as (estimator, reader):
+            with frame_reader(controller, session, camera) as reader:
                 outcome.run = run_servo(
                     name,
                     loop_arm,
