@@ -158,6 +158,25 @@ def add_port_offset(p: argparse.ArgumentParser) -> None:
     )
 
 
+#: ``--arm`` choices: the simulator, a UFactory xArm (SDK), a Franka FR3 (libfranka, docs/franka.md).
+ARMS = ("sim", "xarm", "franka")
+_IP_HELP = (
+    "the xArm's control box address (--arm xarm) or the Franka's FCI address (--arm franka; "
+    "franky-sim: 127.0.0.1); default the scenario's [arm] ip"
+)
+
+
+def add_realtime(p: argparse.ArgumentParser) -> None:
+    """``--realtime auto|ignore|enforce``: libfranka's realtime requirement (--arm franka)."""
+    p.add_argument(
+        "--realtime",
+        choices=("auto", "ignore", "enforce"),
+        default=None,
+        help="--arm franka: libfranka's realtime kernel requirement; auto (default): ignored for a "
+        "loopback address (franky-sim), enforced otherwise",
+    )
+
+
 def _hooks(kwargs: dict[str, Any]) -> Any:
     from geoservo.pipeline import Hooks
 
@@ -175,6 +194,7 @@ def cmd_teach(args: argparse.Namespace, **kwargs: Any) -> int:
         camera=args.camera,
         ip=args.ip,
         port_offset=args.port_offset,
+        realtime=args.realtime,
         q=None if args.q is None else tuple(args.q),
         scenario=args.scenario,
         hand_eye=None if args.hand_eye is None else tuple(args.hand_eye),
@@ -213,6 +233,7 @@ def cmd_servo(args: argparse.Namespace, **kwargs: Any) -> int:
         start=None if args.start is None else tuple(args.start),
         ip=args.ip,
         port_offset=args.port_offset,
+        realtime=args.realtime,
         record=args.record,
         out=Path(args.out),
         max_time=args.max_time,
@@ -277,11 +298,10 @@ def register(subparsers: Any) -> None:
             "T_flange_cam (4,4), timestamp."
         ),
     )
-    t.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
-    t.add_argument(
-        "--ip", default=None, help="xArm control box IP address (--arm xarm; default the scenario's [arm] ip)"
-    )
+    t.add_argument("--arm", choices=ARMS, default="sim", help="arm (default sim)")
+    t.add_argument("--ip", default=None, help=_IP_HELP)
     add_port_offset(t)
+    add_realtime(t)
     t.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
     t.add_argument("--out", type=Path, required=True, help="target file to write (npz)")
     t.add_argument(
@@ -333,7 +353,7 @@ def register(subparsers: Any) -> None:
             "target file's and the scenario's [safety] settings, only when given."
         ),
     )
-    s.add_argument("--arm", choices=("sim", "xarm"), default="sim", help="arm (default sim)")
+    s.add_argument("--arm", choices=ARMS, default="sim", help="arm (default sim)")
     s.add_argument("--camera", type=_camera_type, default="sim", help=_CAMERA_HELP)
     s.add_argument("--target", type=Path, required=True, help="target npz (from teach, or a reference file)")
     s.add_argument(
@@ -357,10 +377,9 @@ def register(subparsers: Any) -> None:
         default=None,
         help="--arm sim: initial joint angles, rad",
     )
-    s.add_argument(
-        "--ip", default=None, help="xArm control box IP address (--arm xarm; default the scenario's [arm] ip)"
-    )
+    s.add_argument("--ip", default=None, help=_IP_HELP)
     add_port_offset(s)
+    add_realtime(s)
     s.add_argument(
         "--record",
         type=Path,

@@ -45,10 +45,12 @@ from geoservo.hardware.factory import (
     ReplayConfig,
     SimCameraConfig,
     camera_name,
+    franka_config,
     make_arm,
     make_camera,
     xarm_config,
 )
+from geoservo.hardware.franka_servo import FrankaDevices, franka_law, franka_runs
 from geoservo.hardware.interfaces import Arm
 from geoservo.hardware.realsense import RealSenseConfig
 from geoservo.hardware.recorder import Recorder
@@ -74,7 +76,7 @@ from geoservo.servo import RunLog
 
 log = logging.getLogger(__name__)
 
-ArmKind = Literal["sim", "xarm"]
+ArmKind = Literal["sim", "xarm", "franka"]
 
 #: Frames ``teach`` discards from a RealSense before keeping one (about 1 s at 30 fps).
 REALSENSE_WARMUP = 30
@@ -156,9 +158,11 @@ class TeachOptions:
 
     Attributes:
         out: target file to write.
-        arm: ``"sim"`` or ``"xarm"``.
+        arm: ``"sim"``, ``"xarm"`` or ``"franka"``.
         camera: the depth camera.
-        ip: xArm control box address (``arm="xarm"``).
+        ip: xArm control box address (``arm="xarm"``), the Franka's FCI address (``arm="franka"``).
+        realtime: the Franka's libfranka realtime setting (``"auto"``, ``"ignore"``, ``"enforce"``;
+            ``None``: auto, :class:`~geoservo.hardware.franka.FrankaConfig`).
         port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real
             arm; ``None``: the scenario's ``[arm] port_offset``).
         q: joint angles to teach at in the simulator, rad (default: the scenario's target).
@@ -178,6 +182,7 @@ class TeachOptions:
     camera: CameraConfig = field(default_factory=SimCameraConfig)
     ip: str | None = None
     port_offset: int | None = None
+    realtime: str | None = None
     q: tuple[float, ...] | None = None
     scenario: Path | None = None
     hand_eye: tuple[float, ...] | None = None
@@ -239,9 +244,13 @@ def teach_live(opts: TeachOptions, hooks: Hooks | None = None) -> TeachResult:
             if opts.q is not None:
                 raise LiveInputError("--q applies to --arm sim only (the real arm is where it is)")
             safety = resolve_safety(scenario, None, opts.safety, real=True)
-            config = xarm_config(*_connection(opts, scenario), dry_run=True)
             ctx = DeviceContext(api_factory=hooks.api_factory, sleep=hooks.xarm_sleep, safety=safety)
-            arm = make_arm(config, ctx)
+            if opts.arm == "franka":  # read only: connects and reads, starts no motion
+                arm = make_arm(
+                    franka_config(_connection(opts, scenario)[0], realtime=opts.realtime, dry_run=True), ctx
+                )
+            else:
+                arm = make_arm(xarm_config(*_connection(opts, scenario), dry_run=True), ctx)
         camera = make_camera(camera_config, DeviceContext(sim=sim, rs_module=hooks.rs_module))
         with camera, arm:
             if safety is not None:
@@ -278,13 +287,14 @@ class ServoOptions:
 
     Attributes:
         target: the target file (:mod:`geoservo.files`).
-        arm: ``"sim"`` or ``"xarm"``.
+        arm: ``"sim"``, ``"xarm"`` or ``"franka"``.
         camera: the depth camera.
         mode: controller mode (default: the scenario's).
         drive: ``"torque"`` or ``"velocity"`` (default: the scenario's; the xArm drives
-            velocity only).
+            velocity only, the Franka torque only).
         start: initial joint angles of the simulated arm, rad (see the module docstring).
-        ip: xArm control box address.
+        ip: xArm control box address; the Franka's FCI address.
+        realtime: the Franka's libfranka realtime setting (``None``: auto).
         port_offset: the xArm's ports shifted by this much (``geoservo xarm-emulator``; 0: a real
             arm; ``None``: the scenario's ``[arm] port_offset``).
         record: folder to save the depth frames seen in (replayable).
@@ -308,6 +318,7 @@ class ServoOptions:
     start: tuple[float, ...] | None = None
     ip: str | None = None
     port_offset: int | None = None
+    realtime: str | None = None
     record: Path | None = None
     out: Path = Path("runs/servo")
     max_time: float | None = None
@@ -369,6 +380,12 @@ def servo_scenario(opts: ServoOptions) -> Scenario:
                 "--drive torque: the xArm backend drives velocity only; use --drive velocity"
             )
         drive = "velocity"
+    if opts.arm == "franka":
+        if drive == "velocity":
+            raise LiveInputError(
+                "--drive velocity: the Franka backend drives torque at 1 kHz; use --drive torque"
+            )
+        drive = "torque"
     try:
         return with_overrides(scenario, mode=opts.mode, drive=drive, max_time=opts.max_time)
     except ScenarioError as exc:
@@ -422,13 +439,29 @@ def servo_live(
     scenario = servo_scenario(opts)
     target_file = load_target(opts.target)
     teaching = teaching_from_target(target_file)
-    real = opts.arm == "xarm"
+    real = opts.arm in ("xarm", "franka")
     safety = resolve_safety(scenario, target_file, opts.safety, real=real)
     controller = build_controller(scenario)
     model = controller.model
     recorder = Recorder(opts.record) if opts.record is not None else None
-    devices: SimulatedDevices | RealDevices
-    if real:
+    devices: SimulatedDevices | RealDevices | FrankaDevices
+    follow = opts.camera == SimCameraConfig()
+    if opts.arm == "franka":
+        if opts.start is not None:
+            raise LiveInputError("--start applies to --arm sim only (the real arm starts where it is)")
+        if opts.dry_run:
+            raise LiveInputError(
+                "--dry-run: the Franka's 1 kHz torque loop has no dry form (libfranka commands every "
+                "cycle); `geoservo teach --arm franka` connects and reads without moving"
+            )
+        controller = replace(controller, law=franka_law(controller.law, model))  # 7 joints, 1 kHz
+        config = franka_config(
+            _connection(opts, scenario)[0], realtime=opts.realtime, clear_errors=opts.clear_errors
+        )
+        scene = _following_scene(scenario, target_file, model) if follow else None
+        devices = FrankaDevices(config, opts.camera, model, hooks, follow_sim=scene)
+        start = Start(opts.name, None)
+    elif real:
         if opts.start is not None:
             raise LiveInputError("--start applies to --arm sim only (the real arm starts where it is)")
         devices = RealDevices(
@@ -436,9 +469,7 @@ def servo_live(
             opts.camera,
             model,
             hooks,
-            follow_sim=(
-                _following_scene(scenario, target_file, model) if opts.camera == SimCameraConfig() else None
-            ),
+            follow_sim=_following_scene(scenario, target_file, model) if follow else None,
         )
         start = Start(opts.name, None)
     else:
@@ -481,11 +512,19 @@ def servo_live(
         target_file.path,
     )
     wall0 = time.perf_counter()
+    outcomes: Sequence[RunOutcome]
     try:
-        outcomes = servo_runs(
-            controller, teaching, devices, [start], safety=safety, dry_run=opts.dry_run, recorder=recorder,
-            on_frame=on_frame, observer=observer,
-        )  # fmt: skip
+        if isinstance(devices, FrankaDevices):  # the law in libfranka's 1 kHz callback
+            assert safety is not None
+            outcomes = franka_runs(
+                controller, teaching, devices, [start], safety=safety, recorder=recorder,
+                on_frame=on_frame, observer=observer,
+            )  # fmt: skip
+        else:
+            outcomes = servo_runs(
+                controller, teaching, devices, [start], safety=safety, dry_run=opts.dry_run,
+                recorder=recorder, on_frame=on_frame, observer=observer,
+            )  # fmt: skip
     finally:
         devices.close()
         if observer is not None:
@@ -532,6 +571,9 @@ def _write(
         "stop_failures": [f"{type(e).__name__}: {e}" for e in outcome.stop_failures],
     }
     extra.update(guard_summary([outcome], safety, loop))
+    callback = getattr(outcome, "franka_callback", None)  # the Franka's 1 kHz loop, timed
+    if callback:
+        extra["franka_callback"] = callback
     arrays: dict[str, np.ndarray] = {}
     guard = outcome.guard
     if opts.dry_run and guard is not None:

@@ -11,10 +11,6 @@ independent of geoservo's law. No wall-clock assertions: timings go to the summa
 
 from __future__ import annotations
 
-import os
-import queue
-import re
-import subprocess
 import sys
 import threading
 from collections.abc import Iterator
@@ -33,71 +29,23 @@ from geoservo.hardware.franka_loop import (
     LoopSettings,
     Sample,
 )
+from geoservo.hardware.franka_sim import franky_sim as run_franky_sim
+from geoservo.hardware.franka_sim import unavailable
 from geoservo.hardware.safety import WorkspaceBox
 
 #: libfranka's joint impedance example gains (N m/rad, N m s/rad).
 KP = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
 KD = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
-READY = re.compile(r"Connect to the server using '([^']+)'")
-
-
-def _need_sdk() -> None:
-    for module, why in (("pylibfranka", "libfranka's Python bindings"), ("franky_sim", "the simulator")):
-        try:
-            __import__(module)
-        except Exception as exc:  # an ImportError, or a binding that fails to load
-            pytest.skip(f"{module} ({why}) cannot be imported: {exc}; pip install 'geoservo[franka,dev]'")
-
-
-def start_franky_sim(timeout: float = 120.0) -> tuple[subprocess.Popen[str], str]:
-    """``franky-sim -s mujoco`` in a process of its own; returns it and the address it serves."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "franky_sim.run_server", "-s", "mujoco"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-    )  # fmt: skip
-    lines: queue.Queue[str | None] = queue.Queue()
-
-    def pump() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.put(line)
-        lines.put(None)
-
-    threading.Thread(target=pump, daemon=True).start()
-    seen = []
-    while True:
-        try:
-            line = lines.get(timeout=timeout)
-        except queue.Empty:
-            proc.kill()
-            raise RuntimeError(f"franky-sim did not start within {timeout:.0f} s: {''.join(seen)}") from None
-        if line is None:
-            raise RuntimeError(f"franky-sim exited ({proc.wait()}): {''.join(seen)}")
-        seen.append(line)
-        m = READY.search(line)
-        if m:
-            return proc, m.group(1)
-
-
-def stop_franky_sim(proc: subprocess.Popen[str]) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 @pytest.fixture(scope="module")
 def franky_sim() -> Iterator[str]:
-    """The address of a franky-sim server running for this module."""
-    _need_sdk()
-    proc, host = start_franky_sim()
-    try:
+    """The address of a franky-sim server running for this module (its own process)."""
+    why = unavailable()
+    if why is not None:
+        pytest.skip(why)
+    with run_franky_sim() as host:
         yield host
-    finally:
-        stop_franky_sim(proc)
 
 
 @pytest.fixture
@@ -108,30 +56,45 @@ def backend(franky_sim: str) -> Iterator[FrankaBackend]:
 
 
 class JointPD:
-    """``tau = Kp (q* - q) - Kd dq`` (the robot adds gravity); :class:`Finish` once there and still."""
+    """``tau = Kp (q_ref - q) - Kd (dq - dq_ref)`` (the robot adds gravity) along a minimum-jerk path
+    from where the first sample finds the arm to ``target`` (at most ``speed`` rad/s on average, in
+    the robot's time); :class:`Finish` once there and still."""
 
-    def __init__(self, target: np.ndarray, tol: float = 2e-3, finish: bool = True) -> None:
+    def __init__(
+        self, target: np.ndarray, tol: float = 2e-3, finish: bool = True, speed: float = 0.4
+    ) -> None:
         self.target = np.asarray(target, dtype=np.float64)
         self.tol = tol
         self.finish = finish
+        self.speed = speed
         self.cycles = 0
+        self._start: tuple[float, np.ndarray, float] | None = None
+
+    def reference(self, t: float, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._start is None:
+            self._start = (t, q.copy(), max(0.2, float(np.abs(self.target - q).max()) / self.speed))
+        t0, q0, T = self._start
+        x = min(max((t - t0) / T, 0.0), 1.0)
+        s, ds = 10 * x**3 - 15 * x**4 + 6 * x**5, (30 * x**2 - 60 * x**3 + 30 * x**4) / T
+        return q0 + s * (self.target - q0), ds * (self.target - q0)
 
     def __call__(self, s: Sample) -> np.ndarray:
         self.cycles += 1
+        q_ref, dq_ref = self.reference(s.robot_t, s.q)
         err = self.target - s.q
         if self.finish and np.abs(err).max() < self.tol and np.abs(s.dq).max() < 0.01:
             raise Finish("at the target")
-        return KP * err - KD * s.dq
+        return KP * (q_ref - s.q) - KD * (s.dq - dq_ref)
 
 
 def zero(s: Sample) -> np.ndarray:
     return np.zeros(7)
 
 
-def move_to(backend: FrankaBackend, q: np.ndarray, tol: float = 2e-3, max_cycles: int = 8000) -> ControlLoop:
+def move_to(backend: FrankaBackend, q: np.ndarray, tol: float = 2e-3, max_cycles: int = 20000) -> ControlLoop:
     """Drive the arm to ``q`` with the joint PD; returns the ended loop."""
     loop = backend.run(JointPD(q, tol), LoopSettings(max_cycles=max_cycles))
-    assert loop.wait(max_cycles / 500 + 10)
+    assert loop.wait(max_cycles / 400 + 10)
     loop.join()
     loop.check()
     return loop

@@ -1,7 +1,8 @@
 """Devices from typed configs: one small config per backend, one factory per interface.
 
-Arms: :class:`SimArmConfig` (the MuJoCo plant of the scenario) and
-:class:`~geoservo.hardware.xarm.XArmConfig` (a UFactory xArm). Cameras:
+Arms: :class:`SimArmConfig` (the MuJoCo plant of the scenario),
+:class:`~geoservo.hardware.xarm.XArmConfig` (a UFactory xArm) and
+:class:`~geoservo.hardware.franka.FrankaConfig` (a Franka FR3 through libfranka). Cameras:
 :class:`SimCameraConfig` (the renderer riding on the simulated arm),
 :class:`~geoservo.hardware.realsense.RealSenseConfig` (a connected RealSense),
 :class:`~geoservo.hardware.realsense_file.RealSenseFileConfig` (a RealSense ``.db3`` / ``.bag``
@@ -23,6 +24,7 @@ from typing import Any
 from numpy.typing import ArrayLike
 
 from geoservo.errors import FileFormatError, ScenarioError
+from geoservo.hardware.franka import FrankaConfig
 from geoservo.hardware.interfaces import Arm, DepthCamera
 from geoservo.hardware.realsense import RealSenseConfig
 from geoservo.hardware.realsense_file import RECORDING_SUFFIXES, RealSenseFileConfig
@@ -73,7 +75,7 @@ class ReplayConfig:
         return "replay:" + ",".join(str(p) for p in self.paths)
 
 
-ArmConfig = SimArmConfig | XArmConfig
+ArmConfig = SimArmConfig | XArmConfig | FrankaConfig
 CameraConfig = SimCameraConfig | RealSenseConfig | RealSenseFileConfig | ReplayConfig
 
 
@@ -158,8 +160,8 @@ class DeviceContext:
 def _sim_camera(config: SimCameraConfig, ctx: DeviceContext) -> DepthCamera:
     if ctx.sim is None:
         raise DeviceConfigError(
-            "--camera sim needs a simulated arm here (teach: --arm sim); with --arm xarm only servo "
-            "takes it, rendering at the arm's joint angles where the target was taught"
+            "--camera sim needs a simulated arm here (teach: --arm sim); with a real arm (xarm, franka) "
+            "only servo takes it, rendering at the arm's joint angles where the target was taught"
         )
     from geoservo.sim.simulator import SimCamera
 
@@ -216,13 +218,23 @@ def _xarm(config: XArmConfig, ctx: DeviceContext) -> Arm:
     )
 
 
+def _franka(config: FrankaConfig, ctx: DeviceContext) -> Arm:
+    from geoservo.hardware.franka import FrankaBackend
+
+    return FrankaBackend(config, safety=ctx.safety, clock=ctx.clock)
+
+
 _CAMERAS: dict[type, Callable[[Any, DeviceContext], DepthCamera]] = {
     SimCameraConfig: _sim_camera,
     RealSenseConfig: _realsense,
     RealSenseFileConfig: _realsense_file,
     ReplayConfig: _replay,
 }
-_ARMS: dict[type, Callable[[Any, DeviceContext], Arm]] = {SimArmConfig: _sim_arm, XArmConfig: _xarm}
+_ARMS: dict[type, Callable[[Any, DeviceContext], Arm]] = {
+    SimArmConfig: _sim_arm,
+    XArmConfig: _xarm,
+    FrankaConfig: _franka,
+}
 
 
 def make_camera(config: CameraConfig, ctx: DeviceContext | None = None) -> DepthCamera:
@@ -236,10 +248,11 @@ def make_camera(config: CameraConfig, ctx: DeviceContext | None = None) -> Depth
 
 
 def make_arm(config: ArmConfig, ctx: DeviceContext | None = None) -> Arm:
-    """The arm of ``config`` (the xArm connects on ``connect()`` / ``with``).
+    """The arm of ``config`` (the xArm and the Franka connect on ``connect()`` / ``with``).
 
     Raises:
-        MissingExtraError: the ``xarm`` extra is not installed (and no ``api_factory``).
+        MissingExtraError: the ``xarm`` extra is not installed (and no ``api_factory``); the
+            Franka's ``franka`` extra is checked on connect.
     """
     return _ARMS[type(config)](config, ctx or DeviceContext())
 
@@ -261,18 +274,44 @@ def xarm_config(
         raise DeviceConfigError(f"{option}: {exc}") from exc
 
 
+def franka_config(
+    ip: str | None, *, realtime: str | None = None, clear_errors: bool = False, dry_run: bool = False
+) -> FrankaConfig:
+    """The Franka config of the command line's ``--ip``, ``--realtime``, ``--clear-errors``, ``--dry-run``.
+
+    Raises:
+        DeviceConfigError: no or an invalid ``ip``, an unknown ``realtime``.
+    """
+    if not ip:
+        raise DeviceConfigError(
+            "--arm franka needs --ip, the robot's FCI address (e.g. 172.16.0.2; franky-sim: 127.0.0.1)"
+        )
+    try:
+        return FrankaConfig(
+            ip=ip,
+            realtime=realtime or "auto",  # type: ignore[arg-type]
+            clear_errors=clear_errors,
+            dry_run=dry_run,
+        )
+    except ValueError as exc:
+        option = "--realtime" if "realtime" in str(exc) else "--ip"
+        raise DeviceConfigError(f"{option}: {exc}") from exc
+
+
 __all__ = [
     "REALSENSE_TIMEOUT_MS",
     "ArmConfig",
     "CameraConfig",
     "DeviceConfigError",
     "DeviceContext",
+    "FrankaConfig",
     "RealSenseConfig",
     "RealSenseFileConfig",
     "ReplayConfig",
     "SimArmConfig",
     "SimCameraConfig",
     "camera_name",
+    "franka_config",
     "make_arm",
     "make_camera",
     "parse_camera",

@@ -101,7 +101,7 @@ class TorqueController(Protocol):
     """The loop's controller: a sample in, the joint torque (7,) N m out, *without* gravity
     (the robot adds its own). Raise :class:`Finish` to end the motion."""
 
-    def __call__(self, sample: Sample) -> FloatArray: ...
+    def __call__(self, sample: Sample, /) -> FloatArray: ...
 
 
 @dataclass(frozen=True)
@@ -167,17 +167,19 @@ class LoopSettings:
     def of(
         safety: SafetyConfig,
         *,
-        speed_margin: float = 1.5,
+        speed_margin: float = 4.0,
         points_flange: Any = None,
         joint_limits: tuple[Any, Any] | None = None,
         **more: Any,
     ) -> LoopSettings:
         """The loop's verdicts from the ``[safety]`` settings.
 
-        A torque law is not speed-limited by construction: the speed limits of ``safety``
-        (what the law is tuned to stay under) times ``speed_margin`` are where the motion is
-        ended. The workspace box, the joint margin and the torque limit are ``safety``'s
-        (``joint_torque_limit`` clips below the FR3's own).
+        The ``[safety]`` speed limits are what the velocity drive clips its commands to; a
+        torque law is not clipped, only checked: the motion is ended when a speed exceeds the
+        limit times ``speed_margin`` (4: 0.63 rad/s per joint, 0.2 m/s and 0.8 rad/s with the
+        defaults; the simulated FR3 of ``examples/fr3_square_hole.toml`` peaks at 0.46 rad/s
+        and 0.12 m/s from 13 cm and 14 deg). The workspace box, the joint margin and the
+        torque limit are ``safety``'s (``joint_torque_limit`` clips below the FR3's own).
         """
         tl = np.asarray(FR3_EFFORT, dtype=np.float64)
         if safety.joint_torque_limit is not None:
