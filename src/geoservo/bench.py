@@ -8,7 +8,10 @@
 * the compute of one hybrid step on a camera frame (image estimate + law), on the
   paper scene and on the twin of the real target frame (``[scene] from_depth``,
   skipped where ``../shared/reference`` is absent);
-* the transport solvers against POT, when ``geoservo.transport.bench`` is present.
+* the transport solvers against POT, when ``geoservo.transport.bench`` is present;
+* the Franka: the FR3 law's cost, and libfranka's 1 kHz callback against franky-sim (zero
+  torque, the law, the law beside an OT solve on a thread and in the worker process;
+  :mod:`geoservo.hardware.franka_bench`), p50 / p99 / max.
 """
 
 from __future__ import annotations
@@ -130,6 +133,9 @@ def run_benchmarks(repeats: int = 200, quick: bool = False) -> list[dict[str, An
         log.info("transport benchmarks not available")
     else:
         rows.extend(run_transport_benchmarks(repeats=max(3, repeats // 40), quick=quick))
+    from geoservo.hardware.franka_bench import franka_rows
+
+    rows.extend(franka_rows(repeats=repeats, quick=quick))
     return rows
 
 

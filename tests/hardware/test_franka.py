@@ -36,6 +36,8 @@ from geoservo.hardware.safety import WorkspaceBox
 #: libfranka's joint impedance example gains (N m/rad, N m s/rad).
 KP = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
 KD = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
+#: an integral term near the target against franky-sim's joint friction (up to 1.1 N m), N m/(rad s).
+KI = np.array([10000.0, 10000.0, 10000.0, 10000.0, 5000.0, 3000.0, 1000.0])
 
 
 @pytest.fixture(scope="module")
@@ -56,12 +58,13 @@ def backend(franky_sim: str) -> Iterator[FrankaBackend]:
 
 
 class JointPD:
-    """``tau = Kp (q_ref - q) - Kd (dq - dq_ref)`` (the robot adds gravity) along a minimum-jerk path
-    from where the first sample finds the arm to ``target`` (at most ``speed`` rad/s on average, in
-    the robot's time); :class:`Finish` once there and still."""
+    """``tau = Kp (q_ref - q) - Kd (dq - dq_ref) + Ki z`` (the robot adds gravity) along a
+    minimum-jerk path from where the first sample finds the arm to ``target`` (at most ``speed``
+    rad/s on average, in the robot's time), the integral ``z`` of the error winding once the path
+    has ended (it takes the joint friction); :class:`Finish` once within ``tol`` and still."""
 
     def __init__(
-        self, target: np.ndarray, tol: float = 2e-3, finish: bool = True, speed: float = 0.4
+        self, target: np.ndarray, tol: float = 2e-4, finish: bool = True, speed: float = 0.4
     ) -> None:
         self.target = np.asarray(target, dtype=np.float64)
         self.tol = tol
@@ -69,6 +72,7 @@ class JointPD:
         self.speed = speed
         self.cycles = 0
         self._start: tuple[float, np.ndarray, float] | None = None
+        self._z = np.zeros(7)
 
     def reference(self, t: float, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._start is None:
@@ -82,16 +86,19 @@ class JointPD:
         self.cycles += 1
         q_ref, dq_ref = self.reference(s.robot_t, s.q)
         err = self.target - s.q
-        if self.finish and np.abs(err).max() < self.tol and np.abs(s.dq).max() < 0.01:
+        if self.finish and np.abs(err).max() < self.tol and np.abs(s.dq).max() < 0.005:
             raise Finish("at the target")
-        return KP * (q_ref - s.q) - KD * (s.dq - dq_ref)
+        assert self._start is not None
+        if s.robot_t >= self._start[0] + self._start[2]:  # the path has ended: wind the integral
+            self._z = np.clip(self._z + err * s.duration_s, -3.0 / KI, 3.0 / KI)
+        return KP * (q_ref - s.q) - KD * (s.dq - dq_ref) + KI * self._z
 
 
 def zero(s: Sample) -> np.ndarray:
     return np.zeros(7)
 
 
-def move_to(backend: FrankaBackend, q: np.ndarray, tol: float = 2e-3, max_cycles: int = 20000) -> ControlLoop:
+def move_to(backend: FrankaBackend, q: np.ndarray, tol: float = 2e-4, max_cycles: int = 20000) -> ControlLoop:
     """Drive the arm to ``q`` with the joint PD; returns the ended loop."""
     loop = backend.run(JointPD(q, tol), LoopSettings(max_cycles=max_cycles))
     assert loop.wait(max_cycles / 400 + 10)

@@ -195,7 +195,7 @@ def _check_callback(summary: dict[str, Any]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("start", ["pose1", "pose2", "pose3"])
+@pytest.mark.parametrize("start", ["pose1", "pose2", "pose4"])
 def test_pose_mode_converges_to_the_taught_view(
     franky_sim: str, taught: Path, taught_ee: np.ndarray, scenario_path: Path, tmp_path: Path, start: str
 ) -> None:

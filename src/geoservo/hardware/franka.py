@@ -286,6 +286,7 @@ class FrankaBackend(Device):
         self.T_flange_tcp: FloatArray = np.eye(4)
         #: the state read on connect.
         self.initial_state: FrankaState | None = None
+        self._time_ref: tuple[float, float] | None = None  # (robot time, monotonic) of the last read
 
     # -- connection --------------------------------------------------------------------
 
@@ -345,6 +346,7 @@ class FrankaBackend(Device):
                 )
             self.T_flange_tcp = state.F_T_EE.copy()
             self.initial_state = state
+            self._time_ref = (state.t, time.monotonic())
             log.info(
                 "franka connected at %s (realtime %s): mode %s, q = %s rad, EE at %s m",
                 self.config.ip,
@@ -386,7 +388,9 @@ class FrankaBackend(Device):
             latest = loop.latest_state()
             if latest is not None:
                 return latest
-        return FrankaState.of(self._call("read_once()", self.robot.read_once))
+        state = FrankaState.of(self._call("read_once()", self.robot.read_once))
+        self._time_ref = (state.t, time.monotonic())
+        return state
 
     def read_joint_state(self) -> JointState:
         """Joint angles and speeds (7,) (the loop's latest while it runs)."""
@@ -402,6 +406,26 @@ class FrankaBackend(Device):
         """The latest joint state the loop saw (reads one when no loop runs): for a camera
         that follows the arm (:class:`~geoservo.hardware.follow.ArmFollowingCamera`)."""
         return self.read_joint_state()
+
+    def robot_time(self) -> float:
+        """The robot's clock, s: the loop's latest state time while it runs (the robot's own 1 kHz
+        count; on franky-sim the simulated time), else the last read's, advanced by the wall clock.
+
+        Reads nothing from libfranka (callable from any thread): a camera thread or the run's
+        bookkeeping keep the robot's time, so on a simulator slower than real time the camera
+        rate, the watchdogs and ``max_time`` stay in the simulation's time.
+        """
+        loop = self._loop
+        if loop is not None:
+            last = loop.latest()
+            if last is not None:
+                if not loop.done:
+                    return last[0].robot_t
+                self._time_ref = (last[0].robot_t, last[0].t)
+        ref = self._time_ref
+        if ref is None:
+            return self._clock()
+        return ref[0] + (time.monotonic() - ref[1])
 
     def tcp_pose(self) -> FloatArray:
         """``O_T_EE`` (4, 4): the end effector where libfranka's kinematics puts it, m."""

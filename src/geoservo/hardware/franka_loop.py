@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import sys
 import threading
 import time
@@ -276,19 +277,13 @@ class CallbackTimer:
 # ----- the per-cycle guard --------------------------------------------------------------
 
 
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Row-wise cross product of (k, 3) ``b`` with (3,) ``a``: ``a x b_i`` (cheaper than np.cross)."""
-    return np.stack(
-        [a[1] * b[:, 2] - a[2] * b[:, 1], a[2] * b[:, 0] - a[0] * b[:, 2], a[0] * b[:, 1] - a[1] * b[:, 0]],
-        axis=1,
-    )
-
-
 class CycleGuard:
     """The verdicts of one cycle: speeds, workspace, joint margins, a finite torque.
 
     The end effector's twist is libfranka's: ``zero_jacobian(state) dq`` (the robot's own
-    model), so the guard needs no model of geoservo's.
+    model), so the guard needs no model of geoservo's. It runs every cycle: the checks are
+    written for a few microseconds (a handful of numpy calls, the 3-vectors in plain floats);
+    the message is built only when one trips.
 
     Args:
         settings: the limits.
@@ -300,78 +295,101 @@ class CycleGuard:
         self.model = model
         self.lower = np.asarray(settings.joint_lower) + settings.joint_margin
         self.upper = np.asarray(settings.joint_upper) - settings.joint_margin
-        self.points = np.asarray(settings.points_flange, dtype=np.float64).reshape(-1, 3)
+        self.points = [
+            tuple(float(c) for c in p) for p in np.asarray(settings.points_flange, float).reshape(-1, 3)
+        ]
         self._EE_T_F: FloatArray | None = None
         ws = settings.workspace
-        self._box = None
+        self._box: tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...] | None, float] | None = None
         if ws is not None:
-            center = None if ws.reach_center is None else np.asarray(ws.reach_center, float)
+            center = None if ws.reach_center is None else tuple(float(c) for c in ws.reach_center)
             self._box = (
-                np.asarray(ws.lower, float),
-                np.asarray(ws.upper, float),
+                tuple(map(float, ws.lower)),
+                tuple(map(float, ws.upper)),
                 center,
                 float(ws.reach_radius),
             )
+        self._cartesian = model is not None and (
+            self._box is not None
+            or settings.linear_speed_limit is not None
+            or settings.angular_speed_limit is not None
+        )
 
-    def _outside(self, p: FloatArray) -> FloatArray:
+    def _outside(self, p: tuple[float, float, float]) -> float:
+        """How far (m) point ``p`` is outside the box plus the reach sphere (0 inside)."""
         assert self._box is not None
         lo, hi, c, r = self._box
-        out = np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)
-        d = np.sqrt((out * out).sum(axis=1))
+        d2 = 0.0
+        for k in range(3):
+            e = lo[k] - p[k] if p[k] < lo[k] else (p[k] - hi[k] if p[k] > hi[k] else 0.0)
+            d2 += e * e
+        d = math.sqrt(d2)
         if c is not None:
-            d = d + np.maximum(np.sqrt(((p - c) ** 2).sum(axis=1)) - r, 0.0)
+            d += max(math.sqrt((p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2 + (p[2] - c[2]) ** 2) - r, 0.0)
         return d
 
     def check(self, sample: Sample, tau: FloatArray) -> str:
         """The reason to end the motion ("" when none)."""
         s = self.s
-        if tau.shape != (N_JOINTS,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (N_JOINTS,) or not math.isfinite(float(tau.sum())):
             return f"the controller returned a non-finite or malformed torque {np.round(tau, 3).tolist()}"
         q, dq = sample.q, sample.dq
-        if s.joint_speed_limit is not None:
+        if s.joint_speed_limit is not None and float(np.abs(dq).max()) > s.joint_speed_limit:
             i = int(np.argmax(np.abs(dq)))
-            if abs(dq[i]) > s.joint_speed_limit:
-                return f"joint {i + 1} at {dq[i]:.3f} rad/s, limit {s.joint_speed_limit:.3f} rad/s"
-        towards = ((q < self.lower) & (dq < 0)) | ((q > self.upper) & (dq > 0))
-        if towards.any():
-            i = int(np.argmax(towards))
-            return (
-                f"joint {i + 1} at {q[i]:.4f} rad moves into its limit margin "
-                f"[{self.lower[i]:.4f}, {self.upper[i]:.4f}] (safety.joint_margin)"
-            )
-        if self.model is None or (self._box is None and s.linear_speed_limit is None):
+            return f"joint {i + 1} at {dq[i]:.3f} rad/s, limit {s.joint_speed_limit:.3f} rad/s"
+        if (q < self.lower).any() or (q > self.upper).any():
+            towards = ((q < self.lower) & (dq < 0)) | ((q > self.upper) & (dq > 0))
+            if towards.any():
+                i = int(np.argmax(towards))
+                return (
+                    f"joint {i + 1} at {q[i]:.4f} rad moves into its limit margin "
+                    f"[{self.lower[i]:.4f}, {self.upper[i]:.4f}] (safety.joint_margin)"
+                )
+        if not self._cartesian:
             return ""
-        J = np.asarray(self.model.zero_jacobian(sample.state), dtype=np.float64).reshape(
-            6, N_JOINTS, order="F"
-        )
-        twist = J @ dq
-        v, w = twist[:3], twist[3:]
+        return self._cartesian_check(sample)
+
+    def _cartesian_check(self, sample: Sample) -> str:
+        s = self.s
+        # zero_jacobian is column-major 6 x 7: as a (7, 6) array its rows are J's columns
+        Jt = np.array(self.model.zero_jacobian(sample.state)).reshape(N_JOINTS, 6)
+        vx, vy, vz, wx, wy, wz = (sample.dq @ Jt).tolist()
+        w2 = wx * wx + wy * wy + wz * wz
+        if s.angular_speed_limit is not None and w2 > s.angular_speed_limit**2:
+            return (
+                f"the end effector turns at {math.sqrt(w2):.3f} rad/s, "
+                f"limit {s.angular_speed_limit:.3f} rad/s"
+            )
         T = sample.O_T_EE
         if self._EE_T_F is None:
             self._EE_T_F = np.linalg.inv(np.asarray(sample.state.F_T_EE, float).reshape(4, 4, order="F"))
-        T_F = T @ self._EE_T_F
-        pts = np.concatenate([(T_F[:3, :3] @ self.points.T).T + T_F[:3, 3], T[:3, 3][None, :]])
-        vel = v + _cross(w, pts - T[:3, 3])
-        if s.angular_speed_limit is not None and float(np.sqrt(w @ w)) > s.angular_speed_limit:
-            return (
-                f"the end effector turns at {np.sqrt(w @ w):.3f} rad/s, "
-                f"limit {s.angular_speed_limit:.3f} rad/s"
+        (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = (T @ self._EE_T_F).tolist()
+        ex, ey, ez = float(T[0, 3]), float(T[1, 3]), float(T[2, 3])
+        look = s.lookahead_s
+        lin2 = None if s.linear_speed_limit is None else s.linear_speed_limit**2
+        points = [
+            (
+                r00 * a + r01 * b + r02 * c + tx,
+                r10 * a + r11 * b + r12 * c + ty,
+                r20 * a + r21 * b + r22 * c + tz,
             )
-        if s.linear_speed_limit is not None:
-            speeds = np.sqrt((vel * vel).sum(axis=1))
-            i = int(np.argmax(speeds))
-            if speeds[i] > s.linear_speed_limit:
+            for a, b, c in self.points
+        ]
+        points.append((ex, ey, ez))  # the end effector
+        for i, (px, py, pz) in enumerate(points):
+            dx, dy, dz = px - ex, py - ey, pz - ez  # the point's velocity: v + w x (p - p_ee)
+            ux, uy, uz = vx + wy * dz - wz * dy, vy + wz * dx - wx * dz, vz + wx * dy - wy * dx
+            sp2 = ux * ux + uy * uy + uz * uz
+            if lin2 is not None and sp2 > lin2:
+                assert s.linear_speed_limit is not None
                 return (
-                    f"a guarded point (#{i}) moves at {speeds[i]:.3f} m/s, "
+                    f"a guarded point (#{i}) moves at {math.sqrt(sp2):.3f} m/s, "
                     f"limit {s.linear_speed_limit:.3f} m/s"
                 )
-        if self._box is not None:
-            d = self._outside(pts + s.lookahead_s * vel)
-            if d.max() > 0:
-                i = int(np.argmax(d))
+            if self._box is not None and self._outside((px + look * ux, py + look * uy, pz + look * uz)) > 0:
                 return (
-                    f"a guarded point (#{i}, at {np.round(pts[i], 3).tolist()} m) would leave the "
-                    f"workspace within {s.lookahead_s:.2f} s (safety.workspace_lower / workspace_upper)"
+                    f"a guarded point (#{i}, at {[round(px, 3), round(py, 3), round(pz, 3)]} m) would leave "
+                    f"the workspace within {look:.2f} s (safety.workspace_lower / workspace_upper)"
                 )
         return ""
 

@@ -457,10 +457,11 @@ class FrankaDevices:
 
             if self.follow_sim is None:
                 raise ScenarioError("--camera sim with a real arm needs the scene to render (follow_sim)")
-            camera = ArmFollowingCamera(self.follow_sim, backend.last_joint_state, pacer.now)
+            camera = ArmFollowingCamera(self.follow_sim, backend.last_joint_state, backend.robot_time)
         else:
             camera = make_camera(self.camera, ctx)
-        yield Session(backend, camera, pacer, pacer.now, None, real=True, startup_check=True)
+        # the run keeps the robot's time (franky-sim's simulated time when it is slower than real)
+        yield Session(backend, camera, pacer, backend.robot_time, None, real=True, startup_check=True)
 
     def close(self) -> None:
         if self.follow_sim is not None:
