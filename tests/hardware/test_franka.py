@@ -367,3 +367,32 @@ def test_dry_run_commands_nothing(franky_sim: str) -> None:
         assert isinstance(b.read_state(), FrankaState)
         with pytest.raises(FrankaError, match="dry run"):
             b.run(zero)
+
+
+# ----- geoservo bench's rows -----------------------------------------------------------
+
+
+def test_bench_law_rows_and_the_proposal_gives_the_same_terms() -> None:
+    if unavailable() is not None:
+        pytest.skip(str(unavailable()))
+    from geoservo.hardware.franka_bench import law_rows
+
+    rows = law_rows(100)
+    assert [r["name"].split(":")[0].strip() for r in rows] == ["FR3 law", "of it", "of it", "proposal"]
+    for r in rows:
+        assert 0 < r["median_ms"] <= r["p99_ms"] <= r["max_ms"]
+    assert rows[-1]["largest_difference"] < 1e-10
+
+
+@pytest.mark.slow
+def test_bench_callback_rows_against_franky_sim() -> None:
+    if unavailable() is not None:
+        pytest.skip(str(unavailable()))
+    from geoservo.hardware.franka_bench import callback_rows
+
+    rows = callback_rows(300)
+    assert len(rows) == 4 and not any("skipped" in r for r in rows)
+    for r in rows:
+        assert r["cycles"] == 300 and 0 < r["median_ms"] <= r["p99_ms"] <= r["max_ms"]
+        assert 0 < r["period_p50_ms"] <= r["period_p99_ms"] <= r["period_max_ms"]
+    assert rows[2]["solves"] > 0 and rows[3]["solves"] > 0
