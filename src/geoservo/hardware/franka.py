@@ -84,7 +84,7 @@ class FrankaError(HardwareError):
         self.call = call
         self.cause = cause
         self.hint = hint
-        msg = f"Franka call {call} failed: {' '.join(cause.split())}"
+        msg = f"Franka call {call} failed: {' '.join(cause.split()).rstrip('.')}"
         if hint:
             msg += f". Hint: {hint}"
         super().__init__(msg)
