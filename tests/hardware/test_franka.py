@@ -211,6 +211,9 @@ def test_connect_and_read_the_state(backend: FrankaBackend) -> None:
     js = backend.read_joint_state()
     np.testing.assert_allclose(js.q, s.q, atol=1e-3)
     np.testing.assert_allclose(backend.tcp_pose(), s.O_T_EE, atol=1e-3)
+    # the camera thread's view of the arm: the last state read, no call to libfranka
+    latest = backend.read_state()
+    np.testing.assert_array_equal(backend.last_joint_state().q, latest.q)
 
 
 def test_the_loop_runs_n_cycles_and_times_itself(backend: FrankaBackend) -> None:

@@ -287,6 +287,7 @@ class FrankaBackend(Device):
         #: the state read on connect.
         self.initial_state: FrankaState | None = None
         self._time_ref: tuple[float, float] | None = None  # (robot time, monotonic) of the last read
+        self._last_state: FrankaState | None = None
 
     # -- connection --------------------------------------------------------------------
 
@@ -390,6 +391,7 @@ class FrankaBackend(Device):
                 return latest
         state = FrankaState.of(self._call("read_once()", self.robot.read_once))
         self._time_ref = (state.t, time.monotonic())
+        self._last_state = state
         return state
 
     def read_joint_state(self) -> JointState:
@@ -403,9 +405,19 @@ class FrankaBackend(Device):
         return JointState(self._clock(), s.q, s.dq)
 
     def last_joint_state(self) -> JointState:
-        """The latest joint state the loop saw (reads one when no loop runs): for a camera
-        that follows the arm (:class:`~geoservo.hardware.follow.ArmFollowingCamera`)."""
-        return self.read_joint_state()
+        """The latest joint state known, without a call to libfranka (callable from any thread:
+        libfranka takes one read or control operation at a time): the loop's latest, else the
+        last state read. For a camera that follows the arm
+        (:class:`~geoservo.hardware.follow.ArmFollowingCamera`, on the camera thread)."""
+        loop = self._loop
+        if loop is not None:
+            js = loop.latest_joint_state()
+            if js is not None:
+                return js
+        last = self._last_state
+        if last is None:
+            raise FrankaError("last_joint_state()", "no state read yet", "connect() first")
+        return JointState(self._clock(), last.q, last.dq)
 
     def robot_time(self) -> float:
         """The robot's clock, s: the loop's latest state time while it runs (the robot's own 1 kHz
