@@ -50,7 +50,8 @@ from geoservo.hardware.factory import (
     make_camera,
     xarm_config,
 )
-from geoservo.hardware.franka_servo import FrankaDevices, franka_law, franka_runs
+from geoservo.hardware.franka_runs import FrankaDevices, franka_runs
+from geoservo.hardware.franka_servo import franka_law
 from geoservo.hardware.interfaces import Arm
 from geoservo.hardware.realsense import RealSenseConfig
 from geoservo.hardware.recorder import Recorder
