@@ -463,19 +463,27 @@ def _fake_camera(repeat_last: bool) -> Any:
     return rs
 
 
-@pytest.mark.parametrize(("repeat_last", "cause"), [(False, "no RealSense frame"), (True, "depth watchdog")])
+@pytest.mark.parametrize(
+    ("repeat_last", "causes"),
+    [(False, ("no RealSense frame", "depth watchdog")), (True, ("depth watchdog",))],
+)
 def test_the_camera_stops_or_goes_stale(
-    taught: Path, tmp_path: Path, capsys: Any, repeat_last: bool, cause: str
+    taught: Path, tmp_path: Path, capsys: Any, repeat_last: bool, causes: tuple[str, ...]
 ) -> None:
-    """The camera (a stand-in module: the arm is under test here) stops; the arm stops."""
+    """The camera (a stand-in module: the arm is under test here) stops; the arm stops.
+
+    A camera that stops delivering is caught by whichever comes first: its own 250 ms wait
+    (on the camera thread) or the depth watchdog of the same 250 ms; either names the camera."""
     rig = Rig()
     rig.hooks = Hooks(rs_module=_fake_camera(repeat_last), on_frame=rig.hooks.on_frame)
     assert rig.servo(taught, tmp_path, "--max-time", "5", camera="realsense") == 1
     assert rig.moved()
     assert_stopped(rig)
     assert rig.velocity()[-1].speeds == pytest.approx((0.0,) * 6)
-    assert cause in assert_whole(tmp_path)["error"]
-    assert cause.split()[-1] in error_line(capsys)
+    error = assert_whole(tmp_path)["error"]
+    assert any(cause in error for cause in causes), error
+    line = error_line(capsys)
+    assert any(cause.split()[-1] in line for cause in causes), line
 
 
 def test_the_host_loop_stalls(taught: Path, tmp_path: Path, capsys: Any) -> None:
