@@ -64,7 +64,10 @@ def franky_sim() -> Iterator[str]:
 def scenario_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The FR3 example with the integral settings for franky-sim's friction."""
     path = tmp_path_factory.mktemp("fr3") / "fr3_franky_sim.toml"
-    text = EXAMPLE.read_text().replace('model = "fr3"', 'model = "fr3"', 1)
+    # the stop rule a little inside the 0.1 deg the tests measure from O_T_EE: geoservo's FR3
+    # model and franky-sim's differ by a few hundredths of a degree (0.103 deg measured once
+    # after stopping at the default 0.05 deg of the model's)
+    text = EXAMPLE.read_text().replace("max_time = 20.0", "max_time = 30.0\ntol_rotation_deg = 0.03", 1)
     path.write_text(text + FRANKY_SIM_INTEGRAL)
     return path
 
