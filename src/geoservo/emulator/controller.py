@@ -39,9 +39,8 @@ import logging
 import math
 import struct
 import threading
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -58,13 +57,13 @@ from geoservo.emulator.protocol import (
     reply_frame,
     version_text,
 )
+from geoservo.emulator.settings import DEFAULT_WAIT_S, DEFAULT_WAITS, PAPER_POSE_1, ControllerSettings
+from geoservo.emulator.writes import MOTION_REGISTERS, WRITE_REGISTERS, Write, decode_values, u8
 from geoservo.lie import SE3
 from geoservo.robot.model import ArmModel, body_jacobian, forward_kinematics
 
 log = logging.getLogger(__name__)
 
-#: The paper's initial pose 1 (rad): where the emulated arm starts by default.
-PAPER_POSE_1 = (1.757546, 0.279253, -1.370084, 0.748746, 1.523672, -2.040290)
 
 #: Controller error codes the emulator raises (``xarm_api_code.md``, Controller Error Code).
 ERROR_ESTOP = 1
@@ -75,105 +74,6 @@ SERVO_ERRORS = range(10, 18)
 #: A warning the emulator raises on ``warning`` (W11: the command buffer is full).
 WARNING_DEFAULT = 11
 
-#: Registers that change the controller (the others only read it).
-WRITE_REGISTERS = frozenset(
-    {
-        Reg.SYSTEM_CONTROL,
-        Reg.MOTION_EN,
-        Reg.SET_STATE,
-        Reg.CLEAN_ERR,
-        Reg.CLEAN_WAR,
-        Reg.SET_BRAKE,
-        Reg.SET_MODE,
-        Reg.SET_TCP_OFFSET,
-        Reg.SET_LOAD_PARAM,
-        Reg.SET_COLLIS_SENS,
-        Reg.SET_TEACH_SENS,
-        Reg.SET_REDUCED_TRSV,
-        Reg.SET_REDUCED_P2PV,
-        Reg.SET_REDUCED_MODE,
-        Reg.SET_LIMIT_XYZ,
-        Reg.SET_REDUCED_JRANGE,
-        Reg.SET_FENSE_ON,
-        Reg.SET_COLLIS_REB,
-        Reg.SET_SELF_COLLIS_CHECK,
-        Reg.VC_SET_JOINTV,
-        Reg.VC_SET_CARTV,
-    }
-)
-#: Writes that move or stop the arm (the rest are settings).
-MOTION_REGISTERS = frozenset({Reg.VC_SET_CARTV, Reg.VC_SET_JOINTV, Reg.SET_STATE})
-
-#: Reply delays, s: what the controller takes before it answers (a real box
-#: answers a read in 1-4 ms; enabling the motors takes longest).
-DEFAULT_WAITS: dict[int, float] = {
-    Reg.MOTION_EN: 0.3,
-    Reg.SET_STATE: 0.02,
-    Reg.SET_MODE: 0.02,
-    Reg.CLEAN_ERR: 0.05,
-    Reg.SET_TCP_OFFSET: 0.02,
-    Reg.SET_LOAD_PARAM: 0.02,
-    Reg.SET_COLLIS_SENS: 0.02,
-}
-DEFAULT_WAIT_S = 0.002
-
-
-@dataclass
-class Write:
-    """One state-changing command the controller received (``t`` on the controller's clock)."""
-
-    t: float
-    register: int
-    values: tuple[Any, ...]
-    error_code: int  # the controller's error when it arrived
-
-    @property
-    def speeds(self) -> tuple[float, ...]:
-        """A velocity command's six speeds (mm/s, rad/s)."""
-        return tuple(self.values[:6])
-
-    @property
-    def duration(self) -> float:
-        """A velocity command's ``duration``, s (-1: none sent)."""
-        return float(self.values[7]) if len(self.values) > 7 else -1.0
-
-    @property
-    def is_setting(self) -> bool:
-        """A settings write (not a motion or stop command)."""
-        return self.register not in MOTION_REGISTERS
-
-
-@dataclass
-class ControllerSettings:
-    """How the emulated controller starts.
-
-    Attributes:
-        q: initial joint angles (6,), rad (default: the paper's pose 1).
-        firmware: reported firmware version.
-        tcp_offset: the controller's TCP offset, ``[x, y, z mm, roll, pitch, yaw rad]``.
-        tcp_load: ``[mass kg, cx, cy, cz mm]``.
-        collision_sensitivity: 0-5.
-        error_code, warn_code: present at start.
-        linear_accel: the ramp's linear acceleration, mm/s^2.
-        angular_accel: the ramp's angular acceleration, rad/s^2.
-        waits: reply delays by register, s (others :data:`DEFAULT_WAIT_S`).
-        position_offset_mm: a calibration offset added to the reported TCP position, mm (a
-            controller whose kinematics disagree with geoservo's model).
-    """
-
-    q: Sequence[float] = PAPER_POSE_1
-    firmware: tuple[int, int, int] = (2, 3, 0)
-    tcp_offset: Sequence[float] = (0.0,) * 6
-    tcp_load: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
-    collision_sensitivity: int = 3
-    error_code: int = 0
-    warn_code: int = 0
-    linear_accel: float = 2000.0
-    angular_accel: float = 20.0
-    waits: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_WAITS))
-    position_offset_mm: Sequence[float] = (0.0, 0.0, 0.0)
-
-
 @dataclass(frozen=True)
 class Reply:
     """What a request produces: the reply after ``delay`` s, then any unasked frames."""
@@ -181,10 +81,6 @@ class Reply:
     frame: bytes
     delay: float
     extra: tuple[bytes, ...] = ()
-
-
-def _u8(payload: bytes, i: int = 0, default: int = 0) -> int:
-    return payload[i] if len(payload) > i else default
 
 
 class EmulatedController:
@@ -413,7 +309,7 @@ class EmulatedController:
                 return None
             payload, extra = handler(self, req)
             if req.register in WRITE_REGISTERS:
-                self.writes.append(Write(self.clock(), req.register, _decode_values(req), self.error_code))
+                self.writes.append(Write(self.clock(), req.register, decode_values(req), self.error_code))
             wait = self.settings.waits.get(req.register, DEFAULT_WAIT_S)
             return Reply(reply_frame(req, self.state_byte(), payload), wait, extra)
 
@@ -458,7 +354,7 @@ class EmulatedController:
         return b"XF1300000001".ljust(40, b"\0"), ()
 
     def _motion_enable(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        on = bool(_u8(req.payload, 1, 1))
+        on = bool(u8(req.payload, 1, 1))
         if self.estop_pressed:
             return b"", ()
         self.enabled = on
@@ -470,7 +366,7 @@ class EmulatedController:
         return b"", ()
 
     def _set_state(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        value = _u8(req.payload)
+        value = u8(req.payload)
         if value == 4:
             self.state = 4
             self._halt()
@@ -506,7 +402,7 @@ class EmulatedController:
         return b"", ()
 
     def _set_mode(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.pending_mode = _u8(req.payload)
+        self.pending_mode = u8(req.payload)
         return b"", ()
 
     def _set_tcp_offset(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
@@ -518,15 +414,15 @@ class EmulatedController:
         return b"", ()
 
     def _set_collision(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.collision_sensitivity = _u8(req.payload)
+        self.collision_sensitivity = u8(req.payload)
         return b"", ()
 
     def _set_teach(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.teach_sensitivity = _u8(req.payload)
+        self.teach_sensitivity = u8(req.payload)
         return b"", ()
 
     def _set_self_collision(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.self_collision = _u8(req.payload)
+        self.self_collision = u8(req.payload)
         return b"", ()
 
     def _get_tcp_pose(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
@@ -552,7 +448,7 @@ class EmulatedController:
         return bytes([self.reduced_on]), ()
 
     def _set_reduced_mode(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.reduced_on = _u8(req.payload) & 1
+        self.reduced_on = u8(req.payload) & 1
         return b"", ()
 
     def _set_limit_xyz(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
@@ -572,16 +468,16 @@ class EmulatedController:
         return b"", ()
 
     def _set_fence(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.fence_on = _u8(req.payload) & 1
+        self.fence_on = u8(req.payload) & 1
         return b"", ()
 
     def _set_rebound(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.collision_rebound = _u8(req.payload) & 1
+        self.collision_rebound = u8(req.payload) & 1
         return b"", ()
 
     def _vc_set_cartv(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
         speeds = np.asarray(read_f32(req.payload, 6))
-        tool = bool(_u8(req.payload, 24, 0))
+        tool = bool(u8(req.payload, 24, 0))
         duration = read_f32(req.payload, 1, 25)[0] if len(req.payload) >= 29 else 0.0
         ready = self.enabled and not self.error_code and self.state not in (4, 5)
         if not ready or self.mode != 5:
@@ -604,7 +500,7 @@ class EmulatedController:
         return b"", (feedback_frame(req.transaction, req.protocol, 2, 0),)
 
     def _set_feedback_type(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
-        self.feedback_type = _u8(req.payload)
+        self.feedback_type = u8(req.payload)
         return b"", ()
 
     def _empty(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
@@ -618,26 +514,6 @@ class EmulatedController:
 
     def _get_hd_types(self, req: Request) -> tuple[bytes, tuple[bytes, ...]]:
         return bytes([0, 0]), ()
-
-
-def _decode_values(req: Request) -> tuple[Any, ...]:
-    """The written values, decoded for the write log (registers of :data:`WRITE_REGISTERS`)."""
-    p = req.payload
-    if req.register == Reg.VC_SET_CARTV:  # six speeds, the frame (1 tool), the duration (-1: none)
-        speeds = tuple(round(v, 6) for v in read_f32(p, 6)) if len(p) >= 24 else ()
-        duration = round(read_f32(p, 1, 25)[0], 6) if len(p) >= 29 else -1.0
-        return (*speeds, _u8(p, 24), duration)
-    if req.register == Reg.SET_TCP_OFFSET:
-        return tuple(round(v, 6) for v in read_f32(p, 6)) if len(p) >= 24 else ()
-    if req.register == Reg.SET_LOAD_PARAM:
-        return tuple(round(v, 6) for v in read_f32(p, 4)) if len(p) >= 16 else ()
-    if req.register in (Reg.SET_REDUCED_TRSV, Reg.SET_REDUCED_P2PV):
-        return tuple(read_f32(p, 1)) if len(p) >= 4 else ()
-    if req.register == Reg.SET_LIMIT_XYZ:
-        return tuple(struct.unpack_from("<6i", p, 0)) if len(p) >= 24 else ()
-    if req.register == Reg.SET_REDUCED_JRANGE:
-        return tuple(read_f32(p, 14)) if len(p) >= 56 else ()
-    return tuple(p)
 
 
 _Handler = Callable[[EmulatedController, Request], tuple[bytes, tuple[bytes, ...]]]
